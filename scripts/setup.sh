@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Idempotent set-up on a fresh machine: a virtual environment in .venv with the
+# pinned third-party packages, every workspace member installed editable, and
+# Debian's LLVM 19 for mitsuba's llvm_ad_rgb variant (best effort: datagen falls
+# back to scalar_rgb with a warning when it is missing).
+# Re-running is cheap: a stamp of the dependency files skips the pip work.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+py=""
+for cand in "${PYTHON:-}" python3.11 python3; do
+  [ -n "$cand" ] && command -v "$cand" >/dev/null 2>&1 && { py=$cand; break; }
+done
+[ -n "$py" ] || { echo "setup: no python3.11 found" >&2; exit 1; }
+[ -x .venv/bin/python ] || "$py" -m venv .venv
+want=$(cat requirements/*.txt pyproject.toml ./*/pyproject.toml scripts/setup.sh | sha256sum | cut -d' ' -f1)
+stamp=.venv/.setup-stamp
+if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
+  echo "setup: installing pinned packages into .venv (first run takes a few minutes)"
+  .venv/bin/python -m pip install -q --upgrade pip 2>&1 | grep -v '^WARNING: Location' || true
+  pipq() { .venv/bin/python -m pip install -q "$@" 2>&1 | grep -v '^WARNING: Location' || true; }
+  pipq -c requirements/constraints.txt -r requirements/base.txt -r requirements/datagen.txt
+  pipq --no-deps -r requirements/lpips.txt
+  pipq --no-deps -e eval -e nerfcast -e relight -e datagen -e launch
+  .venv/bin/python -c "import jax, flax, optax, orbax.checkpoint, gin, OpenImageIO, mitsuba, eval, nerfcast, relight, datagen, launch" \
+    || { echo "setup: import check failed" >&2; exit 1; }
+  echo "$want" > "$stamp"
+fi
+llvm=/usr/lib/x86_64-linux-gnu/libLLVM-19.so
+if [ ! -e "$llvm" ] && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+  echo "setup: installing libllvm19 for mitsuba's llvm variant"
+  (apt-get install -y -q libllvm19 >/dev/null 2>&1 || { apt-get update -q >/dev/null 2>&1 && apt-get install -y -q libllvm19 >/dev/null 2>&1; }) \
+    || echo "setup: warning: libllvm19 not installed; datagen will use scalar_rgb" >&2
+fi
+exit 0
