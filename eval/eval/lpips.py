@@ -19,7 +19,6 @@ import os
 import pickle
 from pathlib import Path
 
-import gin
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -177,7 +176,6 @@ def lpips_distance(params, net, pred, gt, precision=None):
 _lpips_jit = jax.jit(lpips_distance, static_argnames=("net", "precision"))
 
 
-@gin.configurable
 @dataclasses.dataclass(frozen=True)
 class LPIPSConfig:
   net: str = "alex"            # 'alex' or 'vgg'

@@ -14,12 +14,10 @@ Conventions (all explicit, see `MetricConfig`):
 """
 import dataclasses
 
-import gin
 import jax
 import jax.numpy as jnp
 
 
-@gin.configurable
 @dataclasses.dataclass(frozen=True)
 class MetricConfig:
   """Conventions for PSNR and SSIM. Frozen so it can be a static jit argument."""

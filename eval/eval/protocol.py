@@ -1,6 +1,6 @@
 """Evaluation protocols: what is done to predictions and ground truth before the metrics.
 
-A `Protocol` is a frozen, gin-configurable record; every result carries `protocol.as_dict()`
+A `Protocol` is a frozen record (gin binds `make_protocol`); every result carries `protocol.as_dict()`
 (name + every parameter), so a number never travels without the protocol that produced it.
 
 Built-in protocols
@@ -16,6 +16,7 @@ Built-in protocols
      (`psnr_region="mask"` switches PSNR to the masked variant).
 """
 import dataclasses
+
 import gin
 import jax
 import jax.numpy as jnp
@@ -30,7 +31,6 @@ ALIGN_MODES = ("none", "median", "robust")
 ROBUST_LOSSES = ("cauchy", "huber")
 
 
-@gin.configurable
 @dataclasses.dataclass(frozen=True)
 class Protocol:
   name: str = "full"
@@ -76,6 +76,24 @@ def get_protocol(name: str, **overrides) -> Protocol:
   if name not in PROTOCOLS:
     raise ValueError(f"unknown protocol {name!r}; choose one of {sorted(PROTOCOLS)}")
   return dataclasses.replace(PROTOCOLS[name], **overrides)
+
+
+@gin.configurable
+def make_protocol(name: str = "full", align=None, background=None, robust_loss=None,
+                  robust_scale=None, quantize_8bit=None, psnr_region=None, lpips_net=None,
+                  lpips_chunk=None) -> Protocol:
+  """The gin entry point (gin_configs/eval/*.gin): a preset plus the overrides that are set."""
+  fields = {"align": align, "robust_loss": robust_loss, "robust_scale": robust_scale,
+            "quantize_8bit": quantize_8bit, "psnr_region": psnr_region}
+  overrides = {k: v for k, v in fields.items() if v is not None}
+  if background is not None:
+    overrides["background"] = tuple(float(c) for c in background)
+  base = get_protocol(name)
+  if lpips_net is not None or lpips_chunk is not None:
+    overrides["lpips"] = dataclasses.replace(
+        base.lpips, **{k: v for k, v in (("net", lpips_net), ("chunk", lpips_chunk))
+                       if v is not None})
+  return dataclasses.replace(base, **overrides)
 
 
 # --------------------------------------------------------------------------- alignment

@@ -1,0 +1,177 @@
+"""Result tables: per scene and per split group, with mean rows; Markdown, CSV and LaTeX.
+
+Input: one or more results dicts as `eval.cli` writes them (results.json), each for one scene:
+  {"scene": {"name", "material_class", ...}, "protocol": {...}, "methods": {method: {"mean":
+  {"psnr", "ssim", "lpips"}, ...}}}
+The split group of a scene is its material class ("standard", "shiny", ...). Group means
+average the per-scene means (every scene weighs the same, as papers report).
+Tables built from results of different protocols are refused: those numbers do not compare.
+"""
+import csv
+import io
+import json
+
+import numpy as np
+
+METRICS = (("psnr", "PSNR", "↑", "{:.2f}"), ("ssim", "SSIM", "↑", "{:.3f}"),
+           ("lpips", "LPIPS", "↓", "{:.3f}"))
+GROUP_ORDER = ("standard", "shiny")
+MEAN = "mean"
+
+
+def protocol_of(results: list[dict]) -> dict:
+  """The one protocol shared by all results (raises ValueError if they differ)."""
+  if not results:
+    raise ValueError("no results to tabulate")
+  first = results[0]["protocol"]
+  for r in results[1:]:
+    if r["protocol"] != first:
+      raise ValueError(
+          f"scene {r['scene']['name']!r} was evaluated with protocol "
+          f"{r['protocol']['name']!r} {json.dumps(r['protocol'], sort_keys=True)}, scene "
+          f"{results[0]['scene']['name']!r} with {first['name']!r}: not comparable in one table")
+  return first
+
+
+def protocol_line(protocol: dict) -> str:
+  """One human-readable line naming the protocol and its parameters."""
+  keys = ("composite", "background", "align", "quantize_8bit", "psnr_region")
+  params = ", ".join(f"{k}={protocol[k]}" for k in keys if k in protocol)
+  lp = protocol.get("lpips", {})
+  return f"protocol {protocol['name']} ({params}, lpips={lp.get('net', '?')})"
+
+
+def scene_rows(results: list[dict]) -> list[dict]:
+  """Flat rows {group, scene, method, psnr, ssim, lpips} plus one mean row per group/method."""
+  rows = []
+  for r in results:
+    group = r["scene"].get("material_class") or "unknown"
+    for method, res in r["methods"].items():
+      rows.append({"group": group, "scene": r["scene"]["name"], "method": method,
+                   **{k: res["mean"].get(k) for k, *_ in METRICS}})
+  means = []
+  for group in groups_of(rows):
+    for method in methods_of(rows):
+      members = [x for x in rows if x["group"] == group and x["method"] == method]
+      if members:
+        means.append({"group": group, "scene": MEAN, "method": method,
+                      **{k: _mean([x[k] for x in members]) for k, *_ in METRICS}})
+  return rows + means
+
+
+def _mean(values):
+  values = [v for v in values if v is not None]
+  return float(np.mean(values)) if values else None
+
+
+def groups_of(rows):
+  present = {r["group"] for r in rows}
+  return [g for g in GROUP_ORDER if g in present] + sorted(present - set(GROUP_ORDER))
+
+
+def methods_of(rows):
+  seen = []
+  for r in rows:
+    if r["method"] not in seen:
+      seen.append(r["method"])
+  return seen
+
+
+def _fmt(value, fmt):
+  return "–" if value is None else fmt.format(value)
+
+
+def _best(rows, key, arrow):
+  vals = [r[key] for r in rows if r[key] is not None]
+  if len(vals) < 2:
+    return None
+  return max(vals) if arrow == "↑" else min(vals)
+
+
+def _mean_row(rows, group, method):
+  return next((r for r in rows if r["group"] == group and r["method"] == method
+               and r["scene"] == MEAN), None)
+
+
+def markdown(results: list[dict]) -> str:
+  """Paper-layout summary (Method | PSNR SSIM LPIPS per group), then per-scene tables."""
+  protocol = protocol_of(results)
+  rows = scene_rows(results)
+  groups, methods = groups_of(rows), methods_of(rows)
+  out = [f"_{protocol_line(protocol)}_", ""]
+  header = ["Method"] + [f"{g} {name}{arrow}" for g in groups for _, name, arrow, _ in METRICS]
+  out += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+  means = {g: [r for r in rows if r["group"] == g and r["scene"] == MEAN] for g in groups}
+  for method in methods:
+    cells = [method]
+    for g in groups:
+      row = _mean_row(rows, g, method)
+      for key, _, arrow, fmt in METRICS:
+        value = None if row is None else row[key]
+        text = _fmt(value, fmt)
+        cells.append(f"**{text}**" if value is not None and value == _best(means[g], key, arrow)
+                     else text)
+    out.append("| " + " | ".join(cells) + " |")
+  for g in groups:
+    out += ["", f"### {g}", "", "| Scene | Method | PSNR↑ | SSIM↑ | LPIPS↓ |",
+            "|---|---|---|---|---|"]
+    for r in [r for r in rows if r["group"] == g]:
+      scene = "**mean**" if r["scene"] == MEAN else r["scene"]
+      out.append(f"| {scene} | {r['method']} | "
+                 + " | ".join(_fmt(r[k], fmt) for k, _, _, fmt in METRICS) + " |")
+  return "\n".join(out) + "\n"
+
+
+def csv_text(results: list[dict]) -> str:
+  """One row per (group, scene, method) and per group mean (scene='mean'); protocol column."""
+  protocol = protocol_of(results)
+  buf = io.StringIO()
+  writer = csv.writer(buf, lineterminator="\n")
+  writer.writerow(["group", "scene", "method", "psnr", "ssim", "lpips", "protocol",
+                   "protocol_params"])
+  params = json.dumps(protocol, sort_keys=True)
+  for r in scene_rows(results):
+    writer.writerow([r["group"], r["scene"], r["method"]]
+                    + ["" if r[k] is None else f"{r[k]:.6g}" for k, *_ in METRICS]
+                    + [protocol["name"], params])
+  return buf.getvalue()
+
+
+_TEX_SPECIAL = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "_": r"\_", "#": r"\#",
+                "$": r"\$", "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}",
+                "^": r"\textasciicircum{}"}
+
+
+def _tex_escape(text: str) -> str:
+  return "".join(_TEX_SPECIAL.get(ch, ch) for ch in text)
+
+
+def latex(results: list[dict]) -> str:
+  """The paper's table: booktabs, one multicolumn block of PSNR/SSIM/LPIPS per group."""
+  protocol = protocol_of(results)
+  rows = scene_rows(results)
+  groups, methods = groups_of(rows), methods_of(rows)
+  means = {g: [r for r in rows if r["group"] == g and r["scene"] == MEAN] for g in groups}
+  cols = "l" + "ccc" * len(groups)
+  out = [f"% {protocol_line(protocol)}",
+         f"% protocol params: {json.dumps(protocol, sort_keys=True)}",
+         r"\begin{tabular}{" + cols + "}", r"\toprule",
+         " & ".join([""] + [rf"\multicolumn{{3}}{{c}}{{{_tex_escape(g.capitalize())}}}"
+                            for g in groups]) + r" \\"]
+  out.append(" ".join(rf"\cmidrule(lr){{{2 + 3 * i}-{4 + 3 * i}}}" for i in range(len(groups))))
+  arrows = {"↑": r"$\uparrow$", "↓": r"$\downarrow$"}
+  out.append(" & ".join(["Method"] + [f"{name}{arrows[arrow]}" for _ in groups
+                                      for _, name, arrow, _ in METRICS]) + r" \\")
+  out.append(r"\midrule")
+  for method in methods:
+    cells = [_tex_escape(method)]
+    for g in groups:
+      row = _mean_row(rows, g, method)
+      for key, _, arrow, fmt in METRICS:
+        value = None if row is None else row[key]
+        text = "--" if value is None else fmt.format(value)
+        cells.append(rf"\textbf{{{text}}}" if value is not None
+                     and value == _best(means[g], key, arrow) else text)
+    out.append(" & ".join(cells) + r" \\")
+  out += [r"\bottomrule", r"\end{tabular}"]
+  return "\n".join(out) + "\n"
