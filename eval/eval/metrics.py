@@ -45,6 +45,16 @@ def _batched(x):
   return x, False
 
 
+def _pair(pred, gt, ssim_config=None):
+  """Batches, checks and casts a (pred, gt) pair. Returns (pred, gt, was_single)."""
+  pred, single = _batched(pred)
+  gt, _ = _batched(gt)
+  _check_same_shape(pred, gt)
+  if ssim_config is not None:
+    _check_filter_fits(pred, ssim_config)
+  return pred.astype(jnp.float32), gt.astype(jnp.float32), single
+
+
 def mse_to_psnr(mse, max_value=1.0):
   """PSNR in dB from a mean squared error (any shape)."""
   return 10.0 * jnp.log10(max_value**2 / mse)
@@ -58,10 +68,8 @@ def _psnr(pred, gt, config):
 
 def psnr(pred, gt, config: MetricConfig = DEFAULT):
   """PSNR of each image over the full frame. pred, gt: [B,H,W,C] -> [B] (or [H,W,C] -> [])."""
-  pred, single = _batched(pred)
-  gt, _ = _batched(gt)
-  _check_same_shape(pred, gt)
-  out = _psnr(pred.astype(jnp.float32), gt.astype(jnp.float32), config)
+  pred, gt, single = _pair(pred, gt)
+  out = _psnr(pred, gt, config)
   return out[0] if single else out
 
 
@@ -82,16 +90,13 @@ def masked_psnr(pred, gt, mask, config: MetricConfig = DEFAULT):
 
   Returns [B] (or [] for a single image).
   """
-  pred, single = _batched(pred)
-  gt, _ = _batched(gt)
-  mask = jnp.asarray(mask)
+  pred, gt, single = _pair(pred, gt)
+  mask = jnp.asarray(mask, jnp.float32)
   if mask.ndim == 2:
     mask = mask[None]
-  _check_same_shape(pred, gt)
   if mask.shape != pred.shape[:3]:
     raise ValueError(f"mask shape {mask.shape} does not match images {pred.shape[:3]}")
-  out = _masked_psnr(pred.astype(jnp.float32), gt.astype(jnp.float32),
-                     mask.astype(jnp.float32), config)
+  out = _masked_psnr(pred, gt, mask, config)
   return out[0] if single else out
 
 
@@ -145,11 +150,8 @@ def _ssim_map(pred, gt, config):
 
 def ssim_map(pred, gt, config: MetricConfig = DEFAULT):
   """Per-pixel SSIM map, [B,H,W,C] -> [B, H-s+1, W-s+1, C] with s = filter size."""
-  pred, single = _batched(pred)
-  gt, _ = _batched(gt)
-  _check_same_shape(pred, gt)
-  _check_filter_fits(pred, config)
-  out = _ssim_map(pred.astype(jnp.float32), gt.astype(jnp.float32), config)
+  pred, gt, single = _pair(pred, gt, config)
+  out = _ssim_map(pred, gt, config)
   return out[0] if single else out
 
 
@@ -169,11 +171,8 @@ def _ssim(pred, gt, config):
 
 def ssim(pred, gt, config: MetricConfig = DEFAULT):
   """Mean SSIM of each image (over valid pixels and channels). [B,H,W,C] -> [B]."""
-  pred, single = _batched(pred)
-  gt, _ = _batched(gt)
-  _check_same_shape(pred, gt)
-  _check_filter_fits(pred, config)
-  out = _ssim(pred.astype(jnp.float32), gt.astype(jnp.float32), config)
+  pred, gt, single = _pair(pred, gt, config)
+  out = _ssim(pred, gt, config)
   return out[0] if single else out
 
 
