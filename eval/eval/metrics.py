@@ -164,15 +164,15 @@ def image_mean(x):
   return jnp.mean(jnp.mean(jnp.mean(x, axis=2), axis=1), axis=-1)
 
 
-@jax.jit(static_argnames=("config",))
-def _ssim(pred, gt, config):
-  return image_mean(_ssim_map(pred, gt, config))
+_image_mean = jax.jit(image_mean)
 
 
 def ssim(pred, gt, config: MetricConfig = DEFAULT):
   """Mean SSIM of each image (over valid pixels and channels). [B,H,W,C] -> [B]."""
   pred, gt, single = _pair(pred, gt, config)
-  out = _ssim(pred, gt, config)
+  # Two jitted calls on purpose: compiled as one, XLA fuses the whole map into the mean's
+  # reduction loops and the CPU path runs ~2x slower (measured on 8 images of 512^2).
+  out = _image_mean(_ssim_map(pred, gt, config))
   return out[0] if single else out
 
 

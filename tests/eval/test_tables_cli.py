@@ -193,6 +193,25 @@ def test_cli_corrupt_prediction_and_missing_folder(tmp_path, toy, capsys):
   _expect_error(capsys, rc, out, str(tmp_path / "nope"), "does not exist")
 
 
+def test_cli_exr_prediction_is_linear(tmp_path, toy):
+  """An EXR prediction is linear: converted to sRGB it must score like the sRGB PNG it encodes."""
+  root, gt = toy
+  def to_exr(p, names):
+    png = p / f"{names[0]}.png"
+    srgb = imageio.read_image(png)[..., :3]
+    imageio.write_exr(p / f"{names[0]}.exr", imageio.srgb_to_linear(srgb))
+    png.unlink()
+  rc, out, _ = _bad_case(tmp_path, toy, to_exr)
+  assert rc == 0
+  res = json.loads((out / "results.json").read_text())["methods"]["m"]["per_image"]
+  assert run_cli("--scene", root / "scene", "--pred", f"good={root / 'good'}",
+                 "--out", tmp_path / "ref") == 0
+  ref = json.loads((tmp_path / "ref" / "results.json").read_text())["methods"]["good"]["per_image"]
+  # half-float EXR storage then 8-bit rounding: equal up to a few flipped levels
+  assert abs(res[0]["psnr"] - ref[0]["psnr"]) < 0.5
+  assert res[1]["psnr"] == pytest.approx(ref[1]["psnr"], abs=1e-6)
+
+
 def test_cli_failure_keeps_previous_results(tmp_path, toy, capsys, monkeypatch):
   root, _ = toy
   out = tmp_path / "out"
