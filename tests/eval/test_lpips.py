@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval import lpips
+from eval import imageio, lpips
 from eval.errors import InputError
 
 REPO = Path(__file__).resolve().parents[2]
@@ -81,8 +81,8 @@ def test_too_small_image_errors():
 
 
 def read_png(path):
-  import imageio.v3 as iio
-  return iio.imread(path)[..., :3].astype(np.float32) / 255.0
+  """uint8 RGB(A) PNG -> float32 [H,W,3] in [0,1]."""
+  return imageio.read_image(path)[..., :3]
 
 
 @pytest.mark.skipif(not REFERENCE.is_dir(), reason=f"reference images not at {REFERENCE}")
