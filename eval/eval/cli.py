@@ -10,10 +10,12 @@ computed in sRGB display space against the ground truth loaded as sRGB.
 
 Outputs (each file written atomically, results.json last; nothing is written if any input is
 bad): results.json (per-image and mean metrics per method, the protocol), table.md, table.csv,
-table.tex (eval.tables), config.gin (the resolved gin config).
+table.tex (eval.tables), config.gin (the resolved gin config), grid.png (ground truth, each
+method and its error map for the first test frames; --no-grid skips it).
 """
 import argparse
 import datetime
+import io
 import json
 import sys
 from pathlib import Path
@@ -26,7 +28,7 @@ from eval import imageio
 from eval import protocol as protocol_lib
 from eval import scene as scene_lib
 from eval import tables
-from eval.atomic import atomic_write_text
+from eval.atomic import atomic_write_bytes, atomic_write_text
 from eval.errors import InputError
 
 RESULTS_FORMAT = "mvrelight-eval-results"
@@ -78,10 +80,42 @@ def read_predictions(folder: Path, names: list[str], size: tuple[int, int]) -> n
   return np.stack(images)
 
 
-def evaluate_scene(scene_dir, preds: list[tuple[str, Path]], protocol) -> dict:
-  """Evaluates every method on the scene's test split. Returns the results.json dict."""
+def error_grid(gt, preds: dict, names, max_rows: int = 6) -> bytes:
+  """PNG bytes: one row per test frame (up to max_rows): GT, then each method and its |error|."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  rows = min(len(names), max_rows)
+  cols = 1 + 2 * len(preds)
+  fig, axes = plt.subplots(rows, cols, figsize=(1.8 * cols, 1.8 * rows), squeeze=False)
+  for r in range(rows):
+    panels = [("ground truth", gt[r], None)]
+    for method, images in preds.items():
+      err = np.abs(images[r] - gt[r]).mean(-1)
+      panels += [(method, images[r], None), (f"|{method} - gt|", err, "inferno")]
+    for ax, (title, img, cmap) in zip(axes[r], panels):
+      ax.imshow(np.clip(img, 0, 1), cmap=cmap, vmin=0, vmax=1 if cmap is None else 0.25)
+      ax.set_xticks([])
+      ax.set_yticks([])
+      if r == 0:
+        ax.set_title(title, fontsize=8)
+    axes[r][0].set_ylabel(names[r], fontsize=7)
+  fig.tight_layout()
+  buf = io.BytesIO()
+  fig.savefig(buf, format="png", dpi=100)
+  plt.close(fig)
+  return buf.getvalue()
+
+
+def evaluate_scene(scene_dir, preds: list[tuple[str, Path]], protocol, images_out=None) -> dict:
+  """Evaluates every method on the scene's test split. Returns the results.json dict.
+
+  images_out: if a dict, receives the ground truth and predictions (sRGB) for `error_grid`.
+  """
   scene = scene_lib.load_scene(scene_dir, require_test=True)
   gt = scene_lib.load_split(scene, "test", color_space="srgb")
+  if images_out is not None:
+    images_out.update(gt=gt.images, names=gt.names, preds={})
   methods = {}
   for method, folder in tqdm(preds, desc=f"eval {scene.name}", unit="method",
                              disable=len(preds) < 2):
@@ -91,6 +125,8 @@ def evaluate_scene(scene_dir, preds: list[tuple[str, Path]], protocol) -> dict:
     except InputError as e:  # array-level problems: point at the files
       raise InputError(_input_path(scene, gt, e.path), e.problem) from None
     del res["protocol"]  # recorded once, at the top
+    if images_out is not None:
+      images_out["preds"][method] = pred
     methods[method] = {"predictions": str(folder), **res}
   return {
       "format": RESULTS_FORMAT, "version": RESULTS_VERSION,
@@ -117,7 +153,10 @@ def write_outputs(out: Path, files: dict) -> None:
   """Writes each file atomically; results.json last, so its presence means a complete set."""
   names = sorted(files, key=lambda n: n == "results.json")
   for name in names:
-    atomic_write_text(out / name, files[name])
+    if isinstance(files[name], bytes):
+      atomic_write_bytes(out / name, files[name])
+    else:
+      atomic_write_text(out / name, files[name])
 
 
 def load_results(path) -> dict:
@@ -148,6 +187,8 @@ def build_parser():
   p.add_argument("--align", choices=protocol_lib.ALIGN_MODES, default=None,
                  help="per-channel scale alignment (overrides the preset)")
   p.add_argument("--lpips", choices=("alex", "vgg"), default=None, help="LPIPS network")
+  p.add_argument("--grid", action=argparse.BooleanOptionalAction, default=True,
+                 help="also write grid.png: ground truth, predictions and error maps")
   p.add_argument("--gin_file", action="append", default=[], help="gin files (gin_configs/eval)")
   p.add_argument("--gin_param", action="append", default=[], help="gin bindings")
   return p
@@ -172,8 +213,11 @@ def main(argv=None) -> int:
       overrides = {k: v for k, v in (("name", args.protocol), ("align", args.align),
                                      ("lpips_net", args.lpips)) if v is not None}
       protocol = protocol_lib.make_protocol(**overrides)
-      results = evaluate_scene(args.scene, args.pred, protocol)
+      images = {} if args.grid else None
+      results = evaluate_scene(args.scene, args.pred, protocol, images)
       files = table_files([results])
+      if args.grid:
+        files["grid.png"] = error_grid(images["gt"], images["preds"], images["names"])
       files["results.json"] = json.dumps(results, indent=1) + "\n"
     files["config.gin"] = gin.operative_config_str()
     write_outputs(args.out, files)

@@ -97,8 +97,10 @@ def test_cli_writes_results_and_tables(toy, capsys):
   rc = run_cli("--scene", root / "scene", "--pred", f"good={root / 'good'}",
                "--pred", f"bad={root / 'bad'}", "--out", out, "--protocol", "full")
   assert rc == 0
-  assert sorted(os.listdir(out)) == ["config.gin", "results.json", "table.csv", "table.md",
-                                     "table.tex"]
+  assert sorted(os.listdir(out)) == ["config.gin", "grid.png", "results.json", "table.csv",
+                                     "table.md", "table.tex"]
+  grid = imageio.read_image(out / "grid.png")
+  assert grid.shape[0] > 100 and grid.shape[1] > grid.shape[0]  # 3 rows x 5 panels
   res = json.loads((out / "results.json").read_text())
   assert res["protocol"]["name"] == "full" and res["scene"]["material_class"] == "standard"
   # independent check: skimage PSNR of the files as written (8-bit, so rounding is a no-op)
