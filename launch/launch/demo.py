@@ -1,0 +1,91 @@
+"""The main job on the built-in scene: datagen -> relight -> nerfcast -> eval.
+
+  python -m launch.demo --out runs/demo [--size 64] [--steps 1500]
+
+1. datagen renders the built-in shiny scene (16 training views, each under a
+   different lighting, 8 test views under the reference lighting).
+2. relight harmonizes the training views with the shipped tiny model
+   (`relight/checkpoints/tiny`); skipped, and said, if that checkpoint is absent.
+3. nerfcast reconstructs from the harmonized views (NeRF-Casting + shading
+   embedding) and, as a baseline, from the raw views with per-image appearance
+   embeddings (NeRF-W style); it renders the test views.
+4. eval scores every method (and a nearest-training-view floor) and prints the table.
+
+Every step is resumable: rerunning the command skips what finished.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from launch.steps import python_module, run_step
+
+REPO = Path(__file__).resolve().parents[2]
+CHECKPOINT = REPO / "relight" / "checkpoints" / "tiny"
+
+
+def main(argv=None) -> None:
+  p = argparse.ArgumentParser(prog="python -m launch.demo", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--out", type=Path, default=Path("runs/demo"))
+  p.add_argument("--size", type=int, default=64, help="image resolution of the built-in scene")
+  p.add_argument("--steps", type=int, default=None, help="nerfcast steps per run (default: the config's)")
+  p.add_argument("--checkpoint", type=Path, default=CHECKPOINT, help="relighting model checkpoint")
+  args = p.parse_args(argv)
+  out = args.out.resolve()
+  start = time.time()
+  scene_dir = out / "scene"
+
+  def render_scene():
+    import datagen
+    datagen.builtin_scene("shiny_demo", scene_dir, size=args.size, progress=True)
+  run_step(out, "datagen", render_scene, outputs=[scene_dir / "scene.json"])
+
+  relit_dir = out / "relit"
+  methods = {}
+  if (args.checkpoint / "README.md").exists() or any(args.checkpoint.glob("*")):
+    run_step(out, "relight", python_module("relight.cli", "relight", "--checkpoint", args.checkpoint,
+                                           "--scene", scene_dir, "--out", relit_dir),
+             outputs=[relit_dir / "scene.json"])
+    train_scenes = {"ours (relit + shading emb.)": (relit_dir, "full")}
+  else:
+    print(f"skip relight: no checkpoint at {args.checkpoint}; reconstructing from the raw views only")
+    train_scenes = {}
+  train_scenes["raw + appearance emb."] = (scene_dir, "appearance_embedding")
+
+  bindings = [f"TrainConfig.max_steps = {args.steps}"] if args.steps else []
+  for label, (train_scene, variant) in train_scenes.items():
+    key = variant if train_scene == scene_dir else f"{variant}_relit"
+    run_dir = out / "nerfcast" / key
+    cmd = python_module("nerfcast.train", "--scene", train_scene, "--out", run_dir, "--no_progress",
+                        "--gin_configs", REPO / "gin_configs/nerfcast/cpu_small.gin",
+                        REPO / f"gin_configs/nerfcast/{variant}.gin")
+    if bindings:
+      cmd += ["--gin_bindings", *bindings]
+    run_step(out, f"nerfcast_{key}", cmd)
+    # Test views are scored against the original scene's ground truth.
+    run_step(out, f"render_{key}", python_module("nerfcast.render_cli", "--run", run_dir, "--scene", scene_dir,
+                                                 "--out", run_dir / "render"))
+    methods[label] = run_dir / "render" / "test_preds"
+
+  def nearest():
+    from launch.baselines import nearest_view
+    nearest_view(scene_dir, out / "nearest_view")
+  run_step(out, "nearest_view", nearest)
+  methods["nearest training view"] = out / "nearest_view"
+
+  from eval import cli as eval_cli
+  preds = [f"{m}={d}" for m, d in methods.items()]
+  args_eval = ["--scene", str(scene_dir), "--out", str(out / "eval")]
+  for spec in preds:
+    args_eval += ["--pred", spec]
+  print("\n== eval: test views of the built-in scene ==")
+  code = eval_cli.main(args_eval)
+  if code:
+    raise SystemExit(code)
+  print(f"demo finished in {time.time() - start:.0f} s; outputs in {out}")
+
+
+if __name__ == "__main__":
+  main()
