@@ -36,6 +36,7 @@ FORMAT_NAME = "mvrelight-dataset"
 VERSION = 1
 MANIFEST = "manifest.json"
 CONFIG_FILE = "dataset_config.json"
+GIN_FILE = "operative_config.gin"
 
 
 def scene_seed(global_seed: int, index: int) -> int:
@@ -94,6 +95,8 @@ def render_dataset(config, out_dir, shard: int = 0, num_shards: int = 1, *, rend
   scenes_dir = root / "scenes"
   scenes_dir.mkdir(parents=True, exist_ok=True)
   _check_or_write_config(root, cfg)
+  if gin_text is not None:  # the run's resolved gin config, next to its outputs
+    atomic_write_text(root / GIN_FILE, gin_text)
   mine = [e for e in plan(cfg) if e["index"] % num_shards == shard]
   todo = [e for e in mine if not (scenes_dir / e["id"] / COMPLETE_MARKER).exists()]
   log.info("shard %d/%d: %d scenes, %d done, %d to render", shard, num_shards, len(mine), len(mine) - len(todo), len(todo))
@@ -113,7 +116,7 @@ def render_dataset(config, out_dir, shard: int = 0, num_shards: int = 1, *, rend
               "num_train": scene_cfg.num_train, "image_sets": sorted(scene_cfg.extra_sets),
               "resolution": scene_cfg.resolution}
     write_scene(scene_cfg, scenes_dir / e["id"], e["seed"], renderer=renderer, marker=marker,
-                provenance_extra={"dataset_index": e["index"], "gin": gin_text} if gin_text else {"dataset_index": e["index"]})
+                provenance_extra={"dataset_index": e["index"]})
     if bar is not None:
       bar.update(1)
   if bar is not None:

@@ -137,8 +137,9 @@ def load_envmap(path) -> np.ndarray:
 
 
 def save_envmap(path, envmap) -> None:
-  """Writes the map as (atomic) EXR; float32 texels where half would overflow."""
-  imageio.write_exr(path, validate(envmap, path))
+  """Writes the map as (atomic, byte-deterministic) EXR; float32 texels where half would overflow."""
+  from datagen import files  # noqa: PLC0415
+  files.write_exr(path, validate(envmap, path))
 
 
 # ----------------------------------------------------------------------------- procedural maps
@@ -232,7 +233,9 @@ def sunsky(rng=None, height: int = DEFAULT_HEIGHT, *, elevation_deg: float | Non
   sky[dirs[..., 2] <= 0] = 0.0
   sky /= max(mean_radiance(sky, upper_only=True), 1e-12)
   env = sky + _ground(dirs, 1.0, ground_albedo)
-  env += _lobe(dirs, sun, np.radians(sun_size_deg))[..., None] * sun_to_sky * np.array([1.0, 0.92, 0.8])
+  # at least ~a texel wide, so that texel-centre sampling cannot miss the sun
+  size = np.radians(max(sun_size_deg, 0.7 * 180.0 / height))
+  env += _lobe(dirs, sun, size)[..., None] * sun_to_sky * np.array([1.0, 0.92, 0.8])
   return env.astype(np.float32)
 
 

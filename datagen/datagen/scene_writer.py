@@ -27,6 +27,7 @@ import numpy as np
 from datagen import assets as assets_lib
 from datagen import cameras
 from datagen import envmaps
+from datagen import files
 from datagen.config import LIGHT_KINDS, SceneConfig, coerce_scene_config
 from eval import imageio
 from eval.atomic import atomic_dir, atomic_write_text
@@ -99,9 +100,9 @@ class LightSampler:
 
 
 def _write_render(root: Path, sub: str, name: str, out, png_bits: int) -> tuple[str, str]:
-  png, exr = f"{sub}/{name}.png", f"{sub}/{name}.exr"
-  imageio.write_image(root / png, out.rgb, color_space="linear", bits=png_bits)
-  imageio.write_exr(root / exr, out.rgb)
+  """sub/<name>.png (sRGB) and its linear EXR (linear/ for the main images)."""
+  png, exr = f"{sub}/{name}.png", f"{'linear' if sub == 'images' else sub}/{name}.exr"
+  files.write_linear_and_srgb(root, png, exr, out.rgb, png_bits)
   return png, exr
 
 
@@ -163,13 +164,12 @@ def write_scene(config, out_dir, seed: int = 0, *, renderer=None, asset: assets_
       c2w = poses[split][k]
       out = renderer.render(asset, maps[light], c2w, intr, cfg.spp, int(render_seeds[3 * j]))
       png, exr = _write_render(tmp, "images", name, out, cfg.png_bits)
-      imageio.write_exr(tmp / "linear" / f"{name}.exr", out.rgb)
       imageio.write_png(tmp / "masks" / f"{name}.png", out.alpha[..., None])
-      imageio.write_exr(tmp / "depth" / f"{name}.exr", out.depth[..., None])
-      imageio.write_exr(tmp / "normal" / f"{name}.exr", out.normal)
+      files.write_exr(tmp / "depth" / f"{name}.exr", out.depth[..., None])
+      files.write_exr(tmp / "normal" / f"{name}.exr", out.normal)
       frame = Frame(name=name, image=png, intrinsics=intr, camera_to_world=c2w, split=split, color_space="srgb",
                     mask=f"masks/{name}.png", illumination=light_ids[light], is_reference=(split == "train" and k == 0),
-                    aovs={"linear": f"linear/{name}.exr", "depth": f"depth/{name}.exr", "normal": f"normal/{name}.exr"})
+                    aovs={"linear": exr, "depth": f"depth/{name}.exr", "normal": f"normal/{name}.exr"})
       if split == "train" and "relit_gt" in cfg.extra_sets:
         relit = out if light == 0 else renderer.render(asset, maps[0], c2w, intr, cfg.spp, int(render_seeds[3 * j + 1]))
         frame.extra_images["relit_gt"], frame.aovs["relit_gt_linear"] = _write_render(tmp, "relit_gt", name, relit, cfg.png_bits)
