@@ -47,6 +47,11 @@ class RenderOutput:
   normal: np.ndarray
 
 
+def _set_buffer(params, key: str, values: np.ndarray, dtype) -> None:
+  """Sets a mesh buffer from numpy in the variant's own array type (JIT or scalar)."""
+  params[key] = type(params[key])(np.ascontiguousarray(values, dtype).ravel())
+
+
 def unpremultiply(rgb: np.ndarray, alpha: np.ndarray, eps: float = 1e-6) -> np.ndarray:
   """rgb / alpha where alpha > eps, else 0 ([H, W, C], [H, W])."""
   a = alpha[..., None]
@@ -64,6 +69,7 @@ class Renderer:
         "type": "aov", "aovs": "depth:depth,normal:sh_normal",
         "image": {"type": "path", "max_depth": int(max_depth), "rr_depth": int(rr_depth), "hide_emitters": True}})
     self._shape_cache: dict = {}
+    self._last_scene = None
 
   # --------------------------------------------------------------------------- scene pieces
 
@@ -95,12 +101,12 @@ class Renderer:
     mesh = mi.Mesh(name, len(part.vertices), len(part.faces), props=props,
                    has_vertex_normals=normals is not None, has_vertex_texcoords=part.uvs is not None)
     params = mi.traverse(mesh)
-    params["vertex_positions"] = mi.Float(np.ascontiguousarray(part.vertices, np.float32).ravel())
-    params["faces"] = mi.UInt32(np.ascontiguousarray(part.faces, np.uint32).ravel())
+    _set_buffer(params, "vertex_positions", part.vertices, np.float32)
+    _set_buffer(params, "faces", part.faces, np.uint32)
     if normals is not None:
-      params["vertex_normals"] = mi.Float(np.ascontiguousarray(normals, np.float32).ravel())
+      _set_buffer(params, "vertex_normals", normals, np.float32)
     if part.uvs is not None:
-      params["vertex_texcoords"] = mi.Float(np.ascontiguousarray(part.uvs, np.float32).ravel())
+      _set_buffer(params, "vertex_texcoords", part.uvs, np.float32)
     params.update()
     return mesh
 
@@ -122,24 +128,30 @@ class Renderer:
         "sampler": {"type": "independent", "sample_count": int(spp)}})
 
   def scene(self, asset: assets_lib.Asset, envmap: np.ndarray):
-    """A fresh Mitsuba scene of the (cached) shapes under a map.
+    """The Mitsuba scene of the (cached) shapes under a map.
 
-    Not cached on purpose: drjit bakes object instance ids into kernels, and
-    rendering an older scene object again after newer ones were made
-    recompiles (seconds), while building a scene costs ~0.1 s.
+    Only the most recent scene is reused: drjit bakes object instance ids into
+    kernels, and rendering an older scene object again after newer ones were
+    made recompiles (seconds), while building a scene costs ~0.1 s.
     """
-    return self.mi.load_dict({"type": "scene", **self.shapes(asset), "envmap": self.emitter(envmap)})
+    last = self._last_scene
+    if last is not None and last[0] is asset and last[1] is envmap:
+      return last[2]
+    scene = self.mi.load_dict({"type": "scene", **self.shapes(asset), "envmap": self.emitter(envmap)})
+    self._last_scene = (asset, envmap, scene)
+    return scene
 
   def set_normals(self, asset: assets_lib.Asset, normals: list[np.ndarray | None]) -> None:
     """Overwrites the shading normals of the asset's cached meshes in place
     (same objects, so no kernel recompilation); None leaves a part as is."""
+    self._last_scene = None
     for shape, n in zip(self.shapes(asset).values(), normals):
       if n is None:
         continue
       params = self.mi.traverse(shape)
       if "vertex_normals" not in params:
         raise ValueError("cannot set normals on an analytic shape; use assets.perturbable(asset)")
-      params["vertex_normals"] = self.mi.Float(np.ascontiguousarray(n, np.float32).ravel())
+      _set_buffer(params, "vertex_normals", n, np.float32)
       params.update()
 
   # --------------------------------------------------------------------------- rendering

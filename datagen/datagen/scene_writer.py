@@ -147,44 +147,58 @@ def write_scene(config, out_dir, seed: int = 0, *, renderer=None, asset: assets_
   light_ids = [f"light_{k:03d}" for k in range(len(maps))]
   render_seeds = seeds["render"].generate_state(3 * (cfg.num_train + cfg.num_test) + 1)
   perturb_rng = np.random.default_rng(seeds["perturb"])
-  jobs = []
-  for k in range(cfg.num_train):
-    jobs.append(("train", k, 0 if cfg.single_light else k))
+  jobs = [("train", k, 0 if cfg.single_light else k) for k in range(cfg.num_train)]
   jobs += [("test", k, 0) for k in range(cfg.num_test)]
-  frames = []
+  relit_jobs = [j for j, (split, _, light) in enumerate(jobs) if split == "train" and light != 0]
+  # Render order: own-map views, then everything under the reference map back to
+  # back (the renderer reuses its last scene), then the perturbed set.
+  order = ([("main", j) for j, job in enumerate(jobs) if job[2] != 0]
+           + [("main", j) for j, job in enumerate(jobs) if job[2] == 0]
+           + ([("relit_gt", j) for j in relit_jobs] if "relit_gt" in cfg.extra_sets else [])
+           + ([("relit_perturbed", j) for j, job in enumerate(jobs) if job[0] == "train"]
+              if "relit_perturbed" in cfg.extra_sets else []))
+  frames: dict[int, Frame] = {}
   bar = None
   if progress:
     from tqdm import tqdm  # noqa: PLC0415
-    bar = tqdm(total=len(jobs), desc=out_dir.name, unit="view", leave=False)
+    bar = tqdm(total=len(order), desc=out_dir.name, unit="image", leave=False)
   with atomic_dir(out_dir) as tmp:
     for light_id, env, info in zip(light_ids, maps, infos):
       envmaps.save_envmap(tmp / "lights" / f"{light_id}.exr", env)
-    for j, (split, k, light) in enumerate(jobs):
+    for kind, j in order:
+      split, k, light = jobs[j]
       name = f"{split}_{k:03d}"
       c2w = poses[split][k]
-      out = renderer.render(asset, maps[light], c2w, intr, cfg.spp, int(render_seeds[3 * j]))
-      png, exr = _write_render(tmp, "images", name, out, cfg.png_bits)
-      imageio.write_png(tmp / "masks" / f"{name}.png", out.alpha[..., None])
-      files.write_exr(tmp / "depth" / f"{name}.exr", out.depth[..., None])
-      files.write_exr(tmp / "normal" / f"{name}.exr", out.normal)
-      frame = Frame(name=name, image=png, intrinsics=intr, camera_to_world=c2w, split=split, color_space="srgb",
-                    mask=f"masks/{name}.png", illumination=light_ids[light], is_reference=(split == "train" and k == 0),
-                    aovs={"linear": exr, "depth": f"depth/{name}.exr", "normal": f"normal/{name}.exr"})
-      if split == "train" and "relit_gt" in cfg.extra_sets:
-        relit = out if light == 0 else renderer.render(asset, maps[0], c2w, intr, cfg.spp, int(render_seeds[3 * j + 1]))
-        frame.extra_images["relit_gt"], frame.aovs["relit_gt_linear"] = _write_render(tmp, "relit_gt", name, relit, cfg.png_bits)
-      if split == "train" and "relit_perturbed" in cfg.extra_sets:
+      if kind == "main":
+        out = renderer.render(asset, maps[light], c2w, intr, cfg.spp, int(render_seeds[3 * j]))
+        png, exr = _write_render(tmp, "images", name, out, cfg.png_bits)
+        imageio.write_png(tmp / "masks" / f"{name}.png", out.alpha[..., None])
+        files.write_exr(tmp / "depth" / f"{name}.exr", out.depth[..., None])
+        files.write_exr(tmp / "normal" / f"{name}.exr", out.normal)
+        frames[j] = Frame(name=name, image=png, intrinsics=intr, camera_to_world=c2w, split=split, color_space="srgb",
+                          mask=f"masks/{name}.png", illumination=light_ids[light],
+                          is_reference=(split == "train" and k == 0),
+                          aovs={"linear": exr, "depth": f"depth/{name}.exr", "normal": f"normal/{name}.exr"})
+        if split == "train" and light == 0 and "relit_gt" in cfg.extra_sets:
+          # already under the reference map: the view is its own target
+          frames[j].extra_images["relit_gt"], frames[j].aovs["relit_gt_linear"] = _write_render(
+              tmp, "relit_gt", name, out, cfg.png_bits)
+      elif kind == "relit_gt":
+        relit = renderer.render(asset, maps[0], c2w, intr, cfg.spp, int(render_seeds[3 * j + 1]))
+        frames[j].extra_images["relit_gt"], frames[j].aovs["relit_gt_linear"] = _write_render(
+            tmp, "relit_gt", name, relit, cfg.png_bits)
+      else:
         bumped = assets_lib.perturb_normals(asset, perturb_rng, cfg.perturb_amplitude_deg, cfg.perturb_frequency)
         renderer.set_normals(asset, [p.normals for p in bumped.parts])
         try:
           relit = renderer.render(asset, maps[0], c2w, intr, cfg.spp, int(render_seeds[3 * j + 2]))
         finally:
           renderer.set_normals(asset, [p.normals for p in asset.parts])
-        frame.extra_images["relit_perturbed"], frame.aovs["relit_perturbed_linear"] = _write_render(
+        frames[j].extra_images["relit_perturbed"], frames[j].aovs["relit_perturbed_linear"] = _write_render(
             tmp, "relit_perturbed", name, relit, cfg.png_bits)
-      frames.append(frame)
       if bar is not None:
         bar.update(1)
+    frames = [frames[j] for j in range(len(jobs))]
     import mitsuba  # noqa: PLC0415  (already imported by the renderer; version for provenance)
     scene = Scene(
         root=out_dir, name=cfg.name, frames=frames, bounds=Bounds("sphere", (0.0, 0.0, 0.0), 1.0),

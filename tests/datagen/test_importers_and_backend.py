@@ -55,7 +55,13 @@ def test_llvm_failure_falls_back_to_scalar_and_renders(tmp_path):
       "print('VARIANT', backend.variant(), s.provenance['variant'])\n"
       "d = load_split(load_scene(s.root), 'test')\n"
       "sel = d.masks[0] > 0.999\n"
-      "print('MEAN', *d.images[0][sel].mean(0))\n")
+      "print('MEAN', *d.images[0][sel].mean(0))\n"
+      "from datagen.render import Renderer\n"
+      "from datagen import cameras, envmaps\n"
+      "from eval import cameras as ec\n"
+      "box = assets.perturbable(assets.procedural_asset(0, 'box'))\n"
+      "out = Renderer().render(box, envmaps.constant(1.0), ec.look_at([3, 1, 1], [0, 0, 0]), cameras.intrinsics_for(40.0, 8), spp=2)\n"
+      "print('MESH', float(out.alpha.mean()), bool(np.isfinite(out.rgb).all()))\n")
   imageio.write_exr(tmp_path / "c.exr", envmaps.constant(2.0, 8))
   env = {**__import__("os").environ, "DRJIT_LIBLLVM_PATH": "/nonexistent/libLLVM.so"}
   env.pop("DATAGEN_VARIANT", None)
@@ -63,7 +69,9 @@ def test_llvm_failure_falls_back_to_scalar_and_renders(tmp_path):
   assert out.returncode == 0, out.stderr[-3000:]
   assert "VARIANT scalar_rgb scalar_rgb" in out.stdout
   assert "using mitsuba variant 'scalar_rgb'" in out.stderr
-  mean = np.array([float(x) for x in out.stdout.split("MEAN")[1].split()])
+  mean = np.array([float(x) for x in out.stdout.split("MEAN")[1].split("MESH")[0].split()])
+  mesh_alpha, finite = out.stdout.split("MESH")[1].split()
+  assert float(mesh_alpha) > 0.05 and finite == "True"
   expected = np.array([1.0, 0.5, 0.25])  # albedo * L, compared in linear space
   assert np.allclose(mean, expected, rtol=0.05), mean
 
