@@ -14,7 +14,7 @@ import numpy as np
 KINDS = ("diffuse", "plastic", "conductor", "mirror", "principled")
 # Roughness (GGX alpha) below which a glossy surface counts as shiny.
 SHINY_ROUGHNESS = 0.2
-CONDUCTORS = ("Au", "Ag", "Al", "Cu", "Cr", "Ti")
+CONDUCTORS = ("Au", "Ag", "Al", "Cu", "Cr", "W")  # ones whose IOR data ships with mitsuba
 
 
 @dataclasses.dataclass

@@ -74,3 +74,14 @@ def test_perturbed_normals_are_small_smooth_and_unit():
     angle = np.degrees(np.arccos(np.clip(np.sum(p.normals * q.normals, 1), -1, 1)))
     assert angle.max() <= 5.0 + 1e-6 and angle.mean() > 0.5
     assert np.array_equal(p.vertices, q.vertices)
+
+
+def test_every_material_kind_instantiates_in_mitsuba(renderer):
+  mi = renderer.mi
+  rng = np.random.default_rng(0)
+  for name in mat.CONDUCTORS:
+    for roughness in (0.0, 0.1):
+      mi.load_dict(mat.to_mitsuba(mat.Material("conductor", roughness=roughness, conductor=name), mi))
+  for kind in ("diffuse", "plastic", "mirror", "principled"):
+    for roughness in (0.0, 0.3):
+      mi.load_dict(mat.to_mitsuba(mat.Material(kind, roughness=roughness, texture=mat.procedural_texture(rng, 8)), mi))
