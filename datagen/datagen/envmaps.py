@@ -246,10 +246,17 @@ def _bake_sunsky_sky(dirs: np.ndarray, sun: np.ndarray, turbidity: float) -> np.
   emitter = mi.load_dict({"type": "sunsky", "sun_direction": sun.tolist(), "turbidity": float(turbidity),
                           "sun_scale": 0.0, "sky_scale": 1.0})
   flat = dirs.reshape(-1, 3).astype(np.float32)
-  si = dr.zeros(mi.SurfaceInteraction3f, len(flat))
-  si.wi = mi.Vector3f(np.ascontiguousarray(-flat.T))
-  values = np.array(emitter.eval(si), np.float64)
-  values = values.T if values.shape[0] == 3 and values.shape[-1] != 3 else values
+  if backend.variant().startswith("scalar"):  # one direction at a time
+    si = mi.SurfaceInteraction3f()
+    values = np.empty((len(flat), 3))
+    for k, d in enumerate(flat):
+      si.wi = mi.Vector3f(*(-d).tolist())
+      values[k] = np.array(emitter.eval(si), np.float64)
+  else:
+    si = dr.zeros(mi.SurfaceInteraction3f, len(flat))
+    si.wi = mi.Vector3f(np.ascontiguousarray(-flat.T))
+    values = np.array(emitter.eval(si), np.float64)
+    values = values.T if values.shape[0] == 3 and values.shape[-1] != 3 else values
   return np.maximum(values.reshape(dirs.shape), 0.0)
 
 

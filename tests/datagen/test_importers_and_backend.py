@@ -61,7 +61,9 @@ def test_llvm_failure_falls_back_to_scalar_and_renders(tmp_path):
       "from eval import cameras as ec\n"
       "box = assets.perturbable(assets.procedural_asset(0, 'box'))\n"
       "out = Renderer().render(box, envmaps.constant(1.0), ec.look_at([3, 1, 1], [0, 0, 0]), cameras.intrinsics_for(40.0, 8), spp=2)\n"
-      "print('MESH', float(out.alpha.mean()), bool(np.isfinite(out.rgb).all()))\n")
+      "print('MESH', float(out.alpha.mean()), bool(np.isfinite(out.rgb).all()))\n"
+      "sky = envmaps.sunsky(np.random.default_rng(0), 8, sun_to_sky=100.0)\n"
+      "print('SKY', float(envmaps.mean_radiance(sky, True)))\n")
   imageio.write_exr(tmp_path / "c.exr", envmaps.constant(2.0, 8))
   env = {**__import__("os").environ, "DRJIT_LIBLLVM_PATH": "/nonexistent/libLLVM.so"}
   env.pop("DATAGEN_VARIANT", None)
@@ -70,7 +72,10 @@ def test_llvm_failure_falls_back_to_scalar_and_renders(tmp_path):
   assert "VARIANT scalar_rgb scalar_rgb" in out.stdout
   assert "using mitsuba variant 'scalar_rgb'" in out.stderr
   mean = np.array([float(x) for x in out.stdout.split("MEAN")[1].split("MESH")[0].split()])
-  mesh_alpha, finite = out.stdout.split("MESH")[1].split()
+  mesh_alpha, finite = out.stdout.split("MESH")[1].split("SKY")[0].split()
+  # the scalar variant bakes the same sky as the JIT variant of this process
+  sky = envmaps.sunsky(np.random.default_rng(0), 8, sun_to_sky=100.0)
+  assert np.isclose(float(out.stdout.split("SKY")[1]), envmaps.mean_radiance(sky, True), rtol=1e-4)
   assert float(mesh_alpha) > 0.05 and finite == "True"
   expected = np.array([1.0, 0.5, 0.25])  # albedo * L, compared in linear space
   assert np.allclose(mean, expected, rtol=0.05), mean
