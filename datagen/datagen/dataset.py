@@ -88,7 +88,12 @@ def render_dataset(config, out_dir, shard: int = 0, num_shards: int = 1, *, rend
 
   max_scenes: stop after rendering this many (tests and smoke runs).
   """
-  cfg = config if isinstance(config, DatasetConfig) else DatasetConfig(**config)
+  if isinstance(config, DatasetConfig):
+    cfg = config
+  else:
+    fields = dict(config)
+    scene_fields = fields.pop("scene", {})
+    cfg = DatasetConfig(**fields, scene=SceneConfig(**scene_fields))
   if not 0 <= shard < num_shards:
     raise ValueError(f"shard must be in [0, num_shards), got shard={shard}, num_shards={num_shards}")
   root = Path(out_dir)

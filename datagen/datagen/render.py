@@ -11,7 +11,7 @@ Frames (conventions):
 * Envmap: Mitsuba's envmap is +Y up in its local frame with u = atan2(x, -z) /
   2 pi; ENVMAP_TO_WORLD = Rz(90) Rx(90) maps it onto our convention
   (datagen.envmaps: Blender's equirectangular layout, +Z up), which
-  test_render.py checks against envmaps.lookup with a mirror sphere.
+  tests/datagen/test_lighting.py checks against envmaps.lookup with a mirror sphere.
 * Camera: datagen.cameras.opengl_to_mitsuba (flip x and z).
 Images go to numpy and through eval.imageio (never mi.util.write_bitmap,
 whose async writer deadlocked the llvm process here).

@@ -102,3 +102,9 @@ def test_cli_help_and_bad_input_exit_code(tmp_path):
   out = subprocess.run([sys.executable, "-m", "datagen.cli", "manifest", str(tmp_path)], cwd=REPO,
                        capture_output=True, text=True, timeout=60)
   assert out.returncode == 2 and "not a datagen dataset" in out.stderr
+
+
+def test_gin_include_resolves_from_any_cwd(tmp_path, monkeypatch):
+  monkeypatch.chdir(tmp_path)
+  ds = from_gin(GIN / "train_set_tiny.gin", kind=DatasetConfig)
+  assert ds.num_objects == 2 and ds.scene.resolution == 32 and ds.mirror_copies  # tiny overrides + included base
