@@ -15,6 +15,10 @@ from datagen.dataset import build_manifest, load_manifest, plan, render_dataset,
 from datagen.scene_writer import COMPLETE_MARKER, write_scene
 from eval.scene import load_scene, load_split
 
+# module-scoped renders: keep this module on one xdist worker (make test uses --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("datagen_dataset")
+
+
 REPO = Path(__file__).resolve().parents[2]
 TINY = dict(num_objects=2, lightings_per_object=1, mirror_copies=True, seed=7)
 TINY_SCENE = dict(num_train=2, num_test=0, resolution=16, spp=4, env_height=16, extra_sets=("relit_gt",))

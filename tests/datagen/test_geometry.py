@@ -10,7 +10,11 @@ from eval import cameras as eval_cameras
 from eval import imageio
 from eval.scene import load_scene
 
-from conftest import project, raster_coverage
+from datagen_raster_reference import project, raster_coverage
+
+# module-scoped renders: keep this module on one xdist worker (make test uses --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("datagen_geometry")
+
 
 
 @pytest.fixture(scope="module")

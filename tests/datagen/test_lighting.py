@@ -14,6 +14,10 @@ from eval import cameras as eval_cameras
 from eval import imageio
 from eval.scene import load_scene
 
+# module-scoped renders: keep this module on one xdist worker (make test uses --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("datagen_lighting")
+
+
 
 def _rz(deg):
   a = np.radians(deg)
