@@ -33,13 +33,14 @@ for member in ("eval", "datagen"):
   sys.path.insert(0, str(ROOT / member))
 
 
-def _median_time(fn, repeats: int) -> tuple[float, object]:
+def _min_time(fn, repeats: int) -> tuple[float, object]:
+  """Fastest of `repeats` runs: on a shared machine other load only adds time."""
   times, out = [], None
   for _ in range(repeats):
     t = time.perf_counter()
     out = fn()
     times.append(time.perf_counter() - t)
-  return float(np.median(times)), out
+  return float(np.min(times)), out
 
 
 def setup(size: int, variant: str | None):
@@ -62,7 +63,7 @@ def error_vs_time(size, spps, ref_spp, repeats, variant=None):
   for spp in spps:
     sensor = renderer.sensor(c2w, intr, spp)
     renderer.render_raw(scene, sensor, seed=0)  # warm-up (kernel compile)
-    seconds, raw = _median_time(lambda: renderer.render_raw(scene, sensor, seed=1), repeats)
+    seconds, raw = _min_time(lambda: renderer.render_raw(scene, sensor, seed=1), repeats)
     rmse = float(np.sqrt(np.mean((raw[..., :3] - ref) ** 2)))
     rows.append({"spp": spp, "seconds": seconds, "rmse": rmse})
   return rows
@@ -78,9 +79,13 @@ def overhead(size, spp, repeats, variant=None):
     return np.array(mi.render(scene, sensor=sensor, integrator=renderer.integrator, seed=1, spp=spp))
   bare()
   renderer.render(asset, env.copy(), c2w, intr, spp, 1)
-  t_bare, _ = _median_time(bare, repeats)
-  # a fresh map object each time: datagen builds the scene, as for every new lighting
-  t_render, _ = _median_time(lambda: renderer.render(asset, env.copy(), c2w, intr, spp, 1), repeats)
+  # interleaved, so that load changes hit both alike; a fresh map object each time:
+  # datagen builds the scene, as for every new lighting
+  bare_times, render_times = [], []
+  for _ in range(repeats):
+    bare_times.append(_min_time(bare, 1)[0])
+    render_times.append(_min_time(lambda: renderer.render(asset, env.copy(), c2w, intr, spp, 1), 1)[0])
+  t_bare, t_render = min(bare_times), min(render_times)
   cfg = SceneConfig(num_train=repeats, num_test=0, resolution=size, spp=spp, lights=("studio",), extra_sets=(),
                     env_height=64)
   with tempfile.TemporaryDirectory() as tmp:
@@ -129,6 +134,7 @@ def main() -> int:
   p.add_argument("--images-only", action="store_true", help=argparse.SUPPRESS)
   p.add_argument("--variant", default=None, help=argparse.SUPPRESS)
   p.add_argument("--json", default=None, help="also write the figures to this JSON file")
+  p.add_argument("--sections", default="error,overhead,images", help="comma-separated subset to run")
   args = p.parse_args()
   if args.images_only:  # child process for one variant
     print("JSON" + json.dumps(images_per_second(layouts(args.quick), args.variant)))
@@ -136,18 +142,22 @@ def main() -> int:
   size, spps, ref_spp, repeats = (32, [4, 16], 64, 2) if args.quick else (128, [4, 16, 64, 256], 1024, 3)
   print(f"# datagen bench ({'quick' if args.quick else 'full'}), {os.cpu_count()} CPUs; machine may be shared")
   first = args.variants.split(",")[0]
-  rows = error_vs_time(size, spps, ref_spp, repeats, first)
-  print(f"\n## error vs time ({first}, {size}x{size}, reference {ref_spp} spp)")
-  print("| spp | seconds | RMSE | RMSE x sqrt(spp) |")
-  print("|---:|---:|---:|---:|")
-  for r in rows:
-    print(f"| {r['spp']} | {r['seconds']:.3f} | {r['rmse']:.4f} | {r['rmse'] * np.sqrt(r['spp']):.3f} |")
-  ov = overhead(size if args.quick else 256, 16 if args.quick else 64, repeats + 2, first)
-  print(f"\n## overhead over bare mi.render ({first}, {ov['size']}x{ov['size']}, {ov['spp']} spp)")
-  print(f"bare mi.render {ov['bare_s']:.3f}s | Renderer.render {ov['render_s']:.3f}s (ratio {ov['render_ratio']:.3f})"
-        f" | write_scene per image {ov['write_scene_per_image_s']:.3f}s (ratio {ov['write_scene_ratio']:.3f}); target <= 1.10")
-  results = []
-  for variant in args.variants.split(","):
+  sections = set(args.sections.split(","))
+  rows, ov, results = [], {}, []
+  if "error" in sections:
+    rows = error_vs_time(size, spps, ref_spp, repeats, first)
+    print(f"\n## error vs time ({first}, {size}x{size}, reference {ref_spp} spp)")
+    print("| spp | seconds | RMSE | RMSE x sqrt(spp) |")
+    print("|---:|---:|---:|---:|")
+    for r in rows:
+      print(f"| {r['spp']} | {r['seconds']:.3f} | {r['rmse']:.4f} | {r['rmse'] * np.sqrt(r['spp']):.3f} |", flush=True)
+  if "overhead" in sections:
+    ov = overhead(size if args.quick else 256, 16 if args.quick else 64, repeats + 2, first)
+    print(f"\n## overhead over bare mi.render ({first}, {ov['size']}x{ov['size']}, {ov['spp']} spp, fastest of {repeats + 2})")
+    print(f"bare mi.render {ov['bare_s']:.3f}s | Renderer.render {ov['render_s']:.3f}s (ratio {ov['render_ratio']:.3f})"
+          f" | write_scene per image {ov['write_scene_per_image_s']:.3f}s (ratio {ov['write_scene_ratio']:.3f}); target <= 1.10",
+          flush=True)
+  for variant in (args.variants.split(",") if "images" in sections else []):
     cmd = [sys.executable, __file__, "--images-only", "--variant", variant] + (["--quick"] if args.quick else [])
     out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": os.pathsep.join(
         [str(ROOT / "eval"), str(ROOT / "datagen"), os.environ.get("PYTHONPATH", "")])})

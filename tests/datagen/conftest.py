@@ -1,6 +1,5 @@
 """Shared fixtures for datagen tests: one Mitsuba renderer per test process
 (llvm kernels compile once and are reused; see datagen.render)."""
-import numpy as np
 import pytest
 
 pytest.importorskip("mitsuba", reason="datagen tests need the datagen extra (mitsuba)")
