@@ -130,13 +130,23 @@ class Renderer:
   def scene(self, asset: assets_lib.Asset, envmap: np.ndarray):
     """The Mitsuba scene of the (cached) shapes under a map.
 
-    Only the most recent scene is reused: drjit bakes object instance ids into
-    kernels, and rendering an older scene object again after newer ones were
-    made recompiles (seconds), while building a scene costs ~0.1 s.
+    The most recent scene is reused: for the same asset and a map of the same
+    size, the envmap's texels are swapped in place (identical images to a fresh
+    scene, tested), which skips rebuilding the acceleration structure (~50-100 ms).
+    Older scenes are never rendered again: drjit bakes object instance ids into
+    kernels, and going back to an older scene object recompiles (seconds).
     """
     last = self._last_scene
-    if last is not None and last[0] is asset and last[1] is envmap:
-      return last[2]
+    if last is not None and last[0] is asset:
+      if last[1] is envmap:
+        return last[2]
+      if last[1].shape == envmap.shape:
+        params = self.mi.traverse(last[2])
+        padded = np.concatenate([envmap[:, -1:], envmap, envmap[:, :1]], axis=1)  # Mitsuba's wrap columns
+        params["envmap.data"] = type(params["envmap.data"])(np.ascontiguousarray(padded, np.float32))
+        params.update()
+        self._last_scene = (asset, envmap, last[2])
+        return last[2]
     scene = self.mi.load_dict({"type": "scene", **self.shapes(asset), "envmap": self.emitter(envmap)})
     self._last_scene = (asset, envmap, scene)
     return scene

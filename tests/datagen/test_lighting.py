@@ -167,3 +167,21 @@ def test_mirror_at_grazing_angles_is_finite(renderer):
     for arr in (out.rgb, out.alpha, out.depth, out.normal):
       assert np.all(np.isfinite(arr))
     assert out.alpha.max() > 0
+
+
+def test_in_place_envmap_swap_equals_a_fresh_scene(renderer):
+  """The renderer swaps map texels into its last scene; the images must be those of a new scene."""
+  rng = np.random.default_rng(8)
+  asset = assets.procedural_asset(2, "torus")
+  maps = [envmaps.studio(rng, 16), envmaps.low_key(rng, 16)]
+  intr = cameras.intrinsics_for(cameras.fov_to_fill(3.0), 16)
+  c2w = eval_cameras.look_at([2.0, 1.0, 1.5], [0, 0, 0])
+  renderer.render(asset, maps[0], c2w, intr, spp=4, seed=2)
+  scene = renderer._last_scene[2]  # noqa: SLF001
+  swapped = renderer.render(asset, maps[1], c2w, intr, spp=4, seed=2)
+  assert renderer._last_scene[2] is scene  # noqa: SLF001  (the swap path was taken)
+  renderer._last_scene = None  # noqa: SLF001
+  fresh = renderer.render(asset, maps[1], c2w, intr, spp=4, seed=2)
+  assert np.array_equal(swapped.rgb, fresh.rgb) and np.array_equal(swapped.alpha, fresh.alpha)
+  other = renderer.render(asset, maps[0], c2w, intr, spp=4, seed=2)
+  assert not np.array_equal(other.rgb, fresh.rgb)
