@@ -1,0 +1,78 @@
+"""Training losses: the multiview diffusion loss and the VAE loss.
+
+Both return (scalar loss, dict of named scalar stats) and are pure functions
+of (module, batch, rng), ready for `nnx.value_and_grad(..., has_aux=True)`.
+"""
+import jax
+import jax.numpy as jnp
+
+from relight import vae as vae_lib
+
+BATCH_KEYS = ("target_latents", "cond_latents", "raymaps", "reference_map")
+
+
+def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, reference_weight=0.0,
+                   compute_dtype=jnp.float32):
+  """MSE on the schedule's target (epsilon or v) over all views.
+
+  Args:
+    unet: MultiviewUNet.
+    batch: dict with
+      target_latents [B, N, h, w, C]: scaled clean latents of the relit targets,
+      cond_latents [B, N, h, w, C]: scaled latents of the input images,
+      raymaps [B, N, h, w, 6], reference_map [B, N, h, w, 1].
+    rng: PRNG key (noise, times, reference dropping).
+    schedule: schedule.NoiseSchedule (its log-SNR shift uses N from the batch).
+    drop_prob: probability per scene of masking the reference (CFG training).
+    reference_weight: loss weight of the reference view (its target is its own
+      input, so 0 by default: the views to relight carry the loss).
+  Returns:
+    loss, stats {"loss", "mse_nonref", "mse_ref", "drop_fraction"}.
+  """
+  missing = [k for k in BATCH_KEYS if k not in batch]
+  if missing:
+    raise ValueError(f"diffusion_loss: batch lacks {missing}")
+  x0 = batch["target_latents"].astype(jnp.float32)
+  b, n = x0.shape[:2]
+  k_t, k_eps, k_drop = jax.random.split(rng, 3)
+  t = 1.0 - jax.random.uniform(k_t, (b,))  # (0, 1]: never the noise-free end
+  eps = jax.random.normal(k_eps, x0.shape)
+  drop = jax.random.bernoulli(k_drop, drop_prob, (b,))
+  alpha, sigma = schedule.alpha_sigma(t, num_views=n)
+  alpha, sigma = alpha[:, None, None, None, None], sigma[:, None, None, None, None]
+  x_t = alpha * x0 + sigma * eps
+  pred = unet(x_t, batch["cond_latents"], batch["raymaps"], batch["reference_map"], t,
+              drop_reference=drop, compute_dtype=compute_dtype)
+  target = schedule.target(x0, eps, alpha, sigma)
+  per_view = jnp.mean(jnp.square(pred - target), axis=(2, 3, 4))  # [B, N]
+  is_ref = batch["reference_map"].reshape(b, n, -1).mean(-1) > 0.5
+  weights = jnp.where(is_ref, reference_weight, 1.0)
+  loss = jnp.sum(per_view * weights) / jnp.maximum(jnp.sum(weights), 1e-8)
+  mean_over = lambda m: jnp.sum(per_view * m) / jnp.maximum(jnp.sum(m), 1.0)
+  stats = {"loss": loss, "mse_nonref": mean_over(~is_ref), "mse_ref": mean_over(is_ref),
+           "drop_fraction": jnp.mean(drop.astype(jnp.float32))}
+  return loss, stats
+
+
+def vae_loss(vae, images, rng, *, kl_weight, lpips_fn=None, lpips_weight=1.0):
+  """L1 reconstruction + kl_weight * KL (+ lpips_weight * LPIPS if given).
+
+  Args:
+    vae: KLAutoencoder.
+    images: [B, H, W, 3] in [-1, 1].
+    kl_weight: weight of the KL per latent element (SD uses ~1e-6 per pixel sum).
+    lpips_fn: optional (x, y) -> [B] perceptual distance on [-1, 1] images.
+  Returns:
+    loss, stats {"loss", "l1", "kl", "lpips"?}.
+  """
+  recon, mean, logvar = vae(images, rng)
+  l1 = jnp.mean(jnp.abs(recon - images))
+  kl = jnp.mean(vae_lib.kl_to_standard_normal(mean, logvar)) / mean[0].size
+  loss = l1 + kl_weight * kl
+  stats = {"l1": l1, "kl": kl}
+  if lpips_fn is not None:
+    perceptual = jnp.mean(lpips_fn(recon, images))
+    loss = loss + lpips_weight * perceptual
+    stats["lpips"] = perceptual
+  stats["loss"] = loss
+  return loss, stats
