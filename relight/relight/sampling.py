@@ -36,6 +36,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from relight import schedule as sched
+
 SAMPLERS = ("ddim", "dpmpp2m")
 
 
@@ -120,20 +122,33 @@ def threshold_x0(x0, clip_x0=None, dynamic_threshold=None):
   return x0
 
 
+def plan_arrays(solver_plan, final_denoise=True):
+  """Per-evaluation rows (t, alpha, sigma, coef_x, coef_d, coef_prev) as f32 arrays.
+
+  With final_denoise one more row evaluates the model at t_min and returns
+  its x0 (coef_x = 0, coef_d = 1), so the model appears once in the scan.
+  """
+  p = solver_plan
+  rows = [p.times[:-1], p.alpha[:-1], p.sigma[:-1], p.coef_x, p.coef_d, p.coef_prev]
+  if final_denoise:
+    last = [p.times[-1], p.alpha[-1], p.sigma[-1], 0.0, 1.0, 0.0]
+    rows = [np.append(r, v) for r, v in zip(rows, last)]
+  return tuple(jnp.asarray(r, jnp.float32) for r in rows)
+
+
 def solve(denoise_x0, x_init, solver_plan, *, final_denoise=True, clip_x0=None,
           dynamic_threshold=None):
-  """Integrates the ODE from x_init at t_max; traceable (lax.scan).
+  """Integrates the ODE from x_init at t_max; traceable (one lax.scan).
 
   Args:
     denoise_x0: (x, t, alpha, sigma) -> x0 prediction (t, alpha, sigma scalars).
     x_init: state at t_max.
-    solver_plan: SolverPlan.
-    final_denoise: return denoise_x0 at t_min (else the ODE state at t_min).
+    solver_plan: SolverPlan, or the tuple of `plan_arrays` (then final_denoise
+      is whatever the arrays were built with).
+    final_denoise: return the x0 prediction at t_min (else the ODE state there).
   """
-  p = solver_plan
-  f32 = lambda a: jnp.asarray(a, jnp.float32)
-  xs = (f32(p.times[:-1]), f32(p.alpha[:-1]), f32(p.sigma[:-1]), f32(p.coef_x), f32(p.coef_d),
-        f32(p.coef_prev))
+  rows = (solver_plan if isinstance(solver_plan, tuple)
+          else plan_arrays(solver_plan, final_denoise))
   guard = lambda x0: threshold_x0(x0, clip_x0, dynamic_threshold)
 
   def step(carry, coeffs):
@@ -143,9 +158,7 @@ def solve(denoise_x0, x_init, solver_plan, *, final_denoise=True, clip_x0=None,
     d = x0 + cp * (x0 - x0_prev)
     return (cx * x + cd * d, x0), None
 
-  (x, _), _ = jax.lax.scan(step, (x_init, jnp.zeros_like(x_init)), xs)
-  if final_denoise:
-    return guard(denoise_x0(x, f32(p.times[-1]), f32(p.alpha[-1]), f32(p.sigma[-1])))
+  (x, _), _ = jax.lax.scan(step, (x_init, jnp.zeros_like(x_init)), rows)
   return x
 
 
@@ -161,33 +174,22 @@ def sample(unet, cond_latents, raymaps, reference_map, *, sampler="ddim", steps=
     guidance_scale: CFG weight w (1 = no guidance; the paper's default 3).
     rng: key of the initial noise.
     schedule: NoiseSchedule (shifted with N = cond_latents.shape[1]).
+    clip_x0, dynamic_threshold: x0 guards (module docstring).
+    compute_dtype: UNet compute dtype (the solver state stays float32).
+  Both samplers with the same `steps` share one compiled program.
   """
   solver_plan = plan(schedule, cond_latents.shape[1], sampler, steps, t_min=t_min,
                      spacing=spacing)
   x_init = jax.random.normal(rng, cond_latents.shape, jnp.float32)
   return _sample_jit(unet, cond_latents, raymaps, reference_map, x_init,
-                     jnp.float32(guidance_scale), solver_plan=_Static(solver_plan),
-                     schedule=schedule, use_cfg=guidance_scale != 1.0, clip_x0=clip_x0,
-                     dynamic_threshold=dynamic_threshold, compute_dtype=compute_dtype)
+                     jnp.float32(guidance_scale), plan_arrays(solver_plan),
+                     prediction=schedule.prediction, use_cfg=guidance_scale != 1.0,
+                     clip_x0=clip_x0, dynamic_threshold=dynamic_threshold,
+                     compute_dtype=compute_dtype)
 
 
-class _Static:
-  """Hashable-by-content wrapper so a SolverPlan can be a static jit argument."""
-
-  def __init__(self, value):
-    self.value = value
-    self._key = tuple(np.asarray(getattr(value, f.name)).tobytes()
-                      for f in dataclasses.fields(value))
-
-  def __hash__(self):
-    return hash(self._key)
-
-  def __eq__(self, other):
-    return isinstance(other, _Static) and self._key == other._key
-
-
-def make_guided_denoiser(unet, cond_latents, raymaps, reference_map, guidance_scale, schedule, *,
-                         use_cfg=True, compute_dtype=jnp.float32):
+def make_guided_denoiser(unet, cond_latents, raymaps, reference_map, guidance_scale, prediction,
+                         *, use_cfg=True, compute_dtype=jnp.float32):
   """(x, t, alpha, sigma) -> guided x0 prediction of the multiview UNet."""
   b = cond_latents.shape[0]
   twice = lambda a: jnp.concatenate([a, a], axis=0)
@@ -202,19 +204,21 @@ def make_guided_denoiser(unet, cond_latents, raymaps, reference_map, guidance_sc
     else:
       out = unet(x, cond_latents, raymaps, reference_map, jnp.full((b,), t),
                  compute_dtype=compute_dtype)
-    return schedule.to_x0_eps(out.astype(jnp.float32), x, alpha, sigma)[0]
+    out = out.astype(jnp.float32)
+    if prediction == "v":
+      return sched.x0_from_v(out, x, alpha, sigma)
+    return sched.x0_from_eps(out, x, alpha, sigma)
 
   return denoise_x0
 
 
-@nnx.jit(static_argnames=("solver_plan", "schedule", "use_cfg", "clip_x0", "dynamic_threshold",
+@nnx.jit(static_argnames=("prediction", "use_cfg", "clip_x0", "dynamic_threshold",
                           "compute_dtype"))
-def _sample_jit(unet, cond_latents, raymaps, reference_map, x_init, guidance_scale, *,
-                solver_plan, schedule, use_cfg, clip_x0, dynamic_threshold, compute_dtype):
+def _sample_jit(unet, cond_latents, raymaps, reference_map, x_init, guidance_scale, rows, *,
+                prediction, use_cfg, clip_x0, dynamic_threshold, compute_dtype):
   denoise = make_guided_denoiser(unet, cond_latents, raymaps, reference_map, guidance_scale,
-                                 schedule, use_cfg=use_cfg, compute_dtype=compute_dtype)
-  return solve(denoise, x_init, solver_plan.value, clip_x0=clip_x0,
-               dynamic_threshold=dynamic_threshold)
+                                 prediction, use_cfg=use_cfg, compute_dtype=compute_dtype)
+  return solve(denoise, x_init, rows, clip_x0=clip_x0, dynamic_threshold=dynamic_threshold)
 
 
 # ----------------------------------------------------------------------------
