@@ -136,6 +136,12 @@ def plan_arrays(solver_plan, final_denoise=True):
   return tuple(jnp.asarray(r, jnp.float32) for r in rows)
 
 
+def solver_update(x, x0, x0_prev, row):
+  """One step x_i -> x_{i+1} given the x0 predictions at t_i and t_{i-1}."""
+  _, _, _, cx, cd, cp = row
+  return cx * x + cd * (x0 + cp * (x0 - x0_prev))
+
+
 def solve(denoise_x0, x_init, solver_plan, *, final_denoise=True, clip_x0=None,
           dynamic_threshold=None):
   """Integrates the ODE from x_init at t_max; traceable (one lax.scan).
@@ -151,12 +157,10 @@ def solve(denoise_x0, x_init, solver_plan, *, final_denoise=True, clip_x0=None,
           else plan_arrays(solver_plan, final_denoise))
   guard = lambda x0: threshold_x0(x0, clip_x0, dynamic_threshold)
 
-  def step(carry, coeffs):
+  def step(carry, row):
     x, x0_prev = carry
-    t, a, s, cx, cd, cp = coeffs
-    x0 = guard(denoise_x0(x, t, a, s))
-    d = x0 + cp * (x0 - x0_prev)
-    return (cx * x + cd * d, x0), None
+    x0 = guard(denoise_x0(x, *row[:3]))
+    return (solver_update(x, x0, x0_prev, row), x0), None
 
   (x, _), _ = jax.lax.scan(step, (x_init, jnp.zeros_like(x_init)), rows)
   return x

@@ -173,17 +173,21 @@ def kl_to_standard_normal(mean, logvar):
   return kl.reshape(kl.shape[0], -1).sum(-1)
 
 
+encode_jit = nnx.jit(lambda vae, x: vae.encode(x))
+decode_jit = nnx.jit(lambda vae, z: vae.decode(z))
+
+
 def measure_latent_scale(vae, images, rng, *, batch_size=8):
   """1 / std of posterior samples z over `images` [M, H, W, 3] in [-1, 1].
 
   The scaled latents latent_scale * z then have unit standard deviation,
   the variance the noise schedule assumes (SD's 0.18215 was measured so).
   """
-  encode = nnx.jit(lambda m, x, r: sample_posterior(*m.encode(x), r))
   total, total_sq, count = 0.0, 0.0, 0
   for i in range(0, len(images), batch_size):
     rng, sub = jax.random.split(rng)
-    z = np.asarray(encode(vae, jnp.asarray(images[i:i + batch_size]), sub), np.float64)
+    mean, logvar = encode_jit(vae, jnp.asarray(images[i:i + batch_size]))
+    z = np.asarray(sample_posterior(mean, logvar, sub), np.float64)
     total, total_sq, count = total + z.sum(), total_sq + np.square(z).sum(), count + z.size
   if count == 0:
     raise ValueError("measure_latent_scale: no images given")

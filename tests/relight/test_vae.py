@@ -1,0 +1,86 @@
+"""KL autoencoder: shapes, KL against its closed form, latent scale, training signal."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from flax import nnx
+
+from relight import losses
+from relight import vae as vae_lib
+from relight.unet import host_init
+
+CFG = vae_lib.VAEConfig(channels=(16, 16, 32, 32), num_res_blocks=1, norm_groups=8)
+
+
+@pytest.fixture(scope="module")
+def vae():
+  return host_init(lambda: vae_lib.KLAutoencoder(CFG, rngs=nnx.Rngs(0)), seed=0)
+
+
+@pytest.fixture(scope="module")
+def images():
+  """Smooth colour images in [-1, 1]: gradients plus a disc."""
+  yy, xx = np.mgrid[0:32, 0:32] / 31.0
+  out = []
+  for k in range(4):
+    disc = ((xx - 0.3 - 0.1 * k) ** 2 + (yy - 0.5) ** 2 < 0.05).astype(float)
+    out.append(np.stack([xx, yy * (k / 3), disc], -1) * 2 - 1)
+  return np.asarray(out, np.float32)
+
+
+def test_encode_decode_shapes_and_downsampling(vae, images):
+  mean, logvar = nnx.eval_shape(lambda m, x: m.encode(x), vae, jnp.asarray(images))
+  assert mean.shape == logvar.shape == (4, 4, 4, 8)  # 32 / 8, 8 channels
+  assert nnx.eval_shape(lambda m, z: m.decode(z), vae, mean).shape == images.shape
+  assert CFG.downsampling == 8 and vae_lib.VAEConfig.paper().latent_channels == 8
+  with pytest.raises(ValueError, match="divisible by 8"):
+    vae.encode(jnp.zeros((1, 20, 32, 3)))
+
+
+def test_kl_matches_closed_form_and_logvar_is_bounded():
+  rng = np.random.default_rng(0)
+  mean, logvar = rng.normal(size=(2, 3, 3, 8)), rng.normal(size=(2, 3, 3, 8))
+  sd = np.exp(0.5 * logvar)
+  want = np.sum(np.log(1 / sd) + (sd ** 2 + mean ** 2) / 2 - 0.5, axis=(1, 2, 3))
+  np.testing.assert_allclose(vae_lib.kl_to_standard_normal(mean, logvar), want, rtol=1e-5)
+  # Monte Carlo check of the same KL for one example.
+  z = mean[0] + sd[0] * rng.normal(size=(20000,) + mean[0].shape)
+  log_q = -0.5 * (((z - mean[0]) / sd[0]) ** 2 + logvar[0] + np.log(2 * np.pi))
+  log_p = -0.5 * (z ** 2 + np.log(2 * np.pi))
+  mc = np.mean(np.sum(log_q - log_p, axis=(1, 2, 3)))
+  assert abs(mc - want[0]) < 0.05 * want[0]
+  assert vae_lib.LOGVAR_RANGE[1] < 88  # exp(logvar) stays finite in float32
+
+
+def test_latent_scale_gives_unit_std(vae, images):
+  scale = vae_lib.measure_latent_scale(vae, images, jax.random.key(0), batch_size=2)
+  mean, logvar = vae_lib.encode_jit(vae, jnp.asarray(images))
+  assert np.all(np.asarray(logvar) <= vae_lib.LOGVAR_RANGE[1])
+  z = vae_lib.sample_posterior(mean, logvar, jax.random.key(7))
+  assert abs(np.std(np.asarray(z) * scale) - 1.0) < 0.05
+  with pytest.raises(ValueError, match="no images"):
+    vae_lib.measure_latent_scale(vae, images[:0], jax.random.key(0))
+
+
+@pytest.mark.slow
+def test_vae_loss_decreases_and_gradients_are_finite(images):
+  model = host_init(lambda: vae_lib.KLAutoencoder(CFG, rngs=nnx.Rngs(0)), seed=3)
+  opt = nnx.Optimizer(model, optax.adam(2e-3), wrt=nnx.Param)
+
+  @nnx.jit
+  def step(model, opt, x, rng):
+    (loss, stats), grads = nnx.value_and_grad(
+        lambda m: losses.vae_loss(m, x, rng, kl_weight=1e-4), has_aux=True)(model)
+    opt.update(model, grads)
+    finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)]))
+    return loss, stats, finite
+
+  x = jnp.asarray(images)
+  history = []
+  for i in range(25):
+    loss, stats, finite = step(model, opt, x, jax.random.key(i))
+    assert bool(finite) and np.isfinite(float(loss))
+    history.append(float(stats["l1"]))
+  assert np.mean(history[-5:]) < 0.7 * np.mean(history[:3]), history
+  assert set(stats) == {"loss", "l1", "kl"}
