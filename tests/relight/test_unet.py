@@ -42,14 +42,17 @@ def test_diffusion_loss_weights_views_and_drops_references():
 
   batch = _batch(np.random.default_rng(0), 2000, 3, h=4, w=4)
   schedule = sched.NoiseSchedule(prediction="epsilon", zero_terminal_snr=False)
-  loss, stats = losses.diffusion_loss(fake_unet, batch, jax.random.key(0), schedule,
-                                      drop_prob=0.3)
+  def run(b, key):  # jitted: one compile instead of one per eager op
+    loss, stats = losses.diffusion_loss(fake_unet, b, key, schedule, drop_prob=0.3)
+    return loss, stats, seen["drop"], seen["t"]
+
+  loss, stats, drop, t = jax.jit(run)(batch, jax.random.key(0))
   # Epsilon target, zero prediction: the loss is E[eps^2] = 1 over the non-reference views.
   assert abs(float(loss) - 1.0) < 0.01 and abs(float(stats["mse_nonref"]) - 1.0) < 0.01
   assert float(stats["mse_ref"]) > 1e5
   assert abs(float(stats["drop_fraction"]) - 0.3) < 0.03
-  assert seen["drop"].shape == (2000,) and seen["drop"].dtype == jnp.bool_
-  t = np.asarray(seen["t"])
+  assert drop.shape == (2000,) and drop.dtype == jnp.bool_
+  t = np.asarray(t)
   assert t.min() > 0 and t.max() <= 1 and abs(t.mean() - 0.5) < 0.03
   with pytest.raises(ValueError, match="lacks"):
     losses.diffusion_loss(fake_unet, {"cond_latents": batch["cond_latents"]}, jax.random.key(0),
@@ -58,7 +61,9 @@ def test_diffusion_loss_weights_views_and_drops_references():
 
 @pytest.fixture(scope="module")
 def unet():
-  cfg = UNetConfig(channels=(32, 64), attention_levels=(True, True), num_res_blocks=1)
+  # One level (no resampling): the smallest UNet with every block kind, to keep
+  # the bf16 and gradient compiles short.
+  cfg = UNetConfig(channels=(32,), attention_levels=(True,), num_res_blocks=1)
   return host_init(lambda: MultiviewUNet(cfg, rngs=nnx.Rngs(0)), seed=2)
 
 
