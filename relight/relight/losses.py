@@ -41,8 +41,8 @@ def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, reference_weight=0.
   alpha, sigma = schedule.alpha_sigma(t, num_views=n)
   alpha, sigma = alpha[:, None, None, None, None], sigma[:, None, None, None, None]
   x_t = alpha * x0 + sigma * eps
-  pred = unet(x_t, batch["cond_latents"], batch["raymaps"], batch["reference_map"], t,
-              drop_reference=drop, compute_dtype=compute_dtype)
+  pred = unet(x_t, batch["cond_latents"], batch["raymaps"], batch["reference_map"],
+              schedule.noise_level(t, n), drop_reference=drop, compute_dtype=compute_dtype)
   target = schedule.target(x0, eps, alpha, sigma)
   per_view = jnp.mean(jnp.square(pred - target), axis=(2, 3, 4))  # [B, N]
   is_ref = batch["reference_map"].reshape(b, n, -1).mean(-1) > 0.5

@@ -45,6 +45,7 @@ SAMPLERS = ("ddim", "dpmpp2m")
 class SolverPlan:
   """Host-side (float64) time grid and per-step coefficients, length S = steps."""
   times: np.ndarray      # [S + 1] from t_max down to t_min
+  model_times: np.ndarray  # [S + 1] schedule.noise_level(times, N): the UNet's input
   alpha: np.ndarray      # [S + 1]
   sigma: np.ndarray      # [S + 1]
   coef_x: np.ndarray     # [S] sigma_{i+1} / sigma_i
@@ -106,7 +107,8 @@ def plan(schedule, num_views, sampler, steps, *, t_max=1.0, t_min=None, spacing=
     for i in range(1, steps):
       if np.isfinite(h[i]) and np.isfinite(h[i - 1]) and h[i] > 0 and h[i - 1] > 0:
         coef_prev[i] = 0.5 * h[i] / h[i - 1]  # 1 / (2 r_i)
-  return SolverPlan(times, alpha, sigma, coef_x, coef_d, coef_prev)
+  model_times = np.asarray(schedule.noise_level(times, num_views), np.float64)
+  return SolverPlan(times, model_times, alpha, sigma, coef_x, coef_d, coef_prev)
 
 
 def threshold_x0(x0, clip_x0=None, dynamic_threshold=None):
@@ -123,15 +125,15 @@ def threshold_x0(x0, clip_x0=None, dynamic_threshold=None):
 
 
 def plan_arrays(solver_plan, final_denoise=True):
-  """Per-evaluation rows (t, alpha, sigma, coef_x, coef_d, coef_prev) as f32 arrays.
+  """Per-evaluation rows (model t, alpha, sigma, coef_x, coef_d, coef_prev), f32 arrays.
 
   With final_denoise one more row evaluates the model at t_min and returns
   its x0 (coef_x = 0, coef_d = 1), so the model appears once in the scan.
   """
   p = solver_plan
-  rows = [p.times[:-1], p.alpha[:-1], p.sigma[:-1], p.coef_x, p.coef_d, p.coef_prev]
+  rows = [p.model_times[:-1], p.alpha[:-1], p.sigma[:-1], p.coef_x, p.coef_d, p.coef_prev]
   if final_denoise:
-    last = [p.times[-1], p.alpha[-1], p.sigma[-1], 0.0, 1.0, 0.0]
+    last = [p.model_times[-1], p.alpha[-1], p.sigma[-1], 0.0, 1.0, 0.0]
     rows = [np.append(r, v) for r, v in zip(rows, last)]
   return tuple(jnp.asarray(r, jnp.float32) for r in rows)
 
@@ -147,7 +149,8 @@ def solve(denoise_x0, x_init, solver_plan, *, final_denoise=True, clip_x0=None,
   """Integrates the ODE from x_init at t_max; traceable (one lax.scan).
 
   Args:
-    denoise_x0: (x, t, alpha, sigma) -> x0 prediction (t, alpha, sigma scalars).
+    denoise_x0: (x, t, alpha, sigma) -> x0 prediction (scalars; t is the
+      model's noise-level input, `NoiseSchedule.noise_level`).
     x_init: state at t_max.
     solver_plan: SolverPlan, or the tuple of `plan_arrays` (then final_denoise
       is whatever the arrays were built with).

@@ -98,6 +98,22 @@ class NoiseSchedule:
       return ab
     return ab / (ab + (1.0 - ab) * e)
 
+  def noise_level(self, t, num_views=1):
+    """What the denoiser is conditioned on: the time of the *unshifted* schedule
+    with the same alpha_bar as the shifted one at t (= t without a shift).
+
+    In [0, 1] and finite at both ends (log-SNR is not), and it means the same
+    noise level for every N, so one model serves all curriculum stages.
+    """
+    if self.shift(num_views) == 0.0:
+      return t
+    ab = self.alpha_bar(t, num_views)
+    grid = np.concatenate([[1.0], self.alphas_cumprod()])[::-1]  # increasing
+    tt = np.linspace(0.0, 1.0, self.num_train_steps + 1)[::-1]
+    if isinstance(ab, np.ndarray) or np.isscalar(ab):
+      return np.interp(ab, grid, tt)
+    return jnp.interp(ab, jnp.asarray(grid, jnp.float32), jnp.asarray(tt, jnp.float32))
+
   def alpha_sigma(self, t, num_views=1):
     """(alpha, sigma) at t; alpha^2 + sigma^2 = 1."""
     ab = self.alpha_bar(t, num_views)

@@ -22,9 +22,11 @@ the reference view are moved to the end of each scene's key sequence and the
 key length is cut by h*w, which every attention backend supports without a
 dense mask (attention is invariant to the order of keys).
 
-timesteps: continuous t in [0, 1] of the noise schedule (t = 0 clean); the
-model embeds 1000 * t sinusoidally like SD. t, not log-SNR, because log-SNR is
-infinite at both ends of a zero-terminal-SNR schedule.
+timesteps: the noise level as a time in [0, 1] of the *unshifted* base
+schedule (`NoiseSchedule.noise_level(t, N)`; equal to the sampling time t when
+there is no log-SNR shift), 0 = clean; embedded as 1000 * t sinusoidally like
+SD. Not log-SNR, which is infinite at both ends of a zero-terminal-SNR
+schedule; not the shifted t, whose meaning would change with N.
 """
 import dataclasses
 import math
@@ -291,7 +293,7 @@ class MultiviewUNet(nnx.Module):
       noisy_latents, cond_latents: [B, N, h, w, C].
       raymaps: [B, N, h, w, 6] (origin, direction) relative to the reference camera.
       reference_map: [B, N, h, w, 1], ones on the (single) reference view.
-      timesteps: [B] continuous t in [0, 1].
+      timesteps: [B] noise level in [0, 1] (`NoiseSchedule.noise_level`).
       drop_reference: optional bool [B]; True masks the reference view's keys.
       compute_dtype: dtype of matmuls/convs (params stay float32; norms and
         softmax statistics are float32).

@@ -49,6 +49,14 @@ def test_logsnr_shift_with_num_views(n):
   np.testing.assert_allclose(shifted.logsnr(t, n), base.logsnr(t) - math.log(n), atol=1e-9)
   np.testing.assert_allclose(fixed.logsnr(t, n), base.logsnr(t) - 1.5, atol=1e-9)
   assert shifted.alpha_bar(0.0, n) == 1.0 and shifted.alpha_bar(1.0, n) == 0.0
+  # The model's noise-level input: the unshifted time with the same alpha_bar.
+  level = shifted.noise_level(t, n)
+  np.testing.assert_allclose(base.alpha_bar(level), shifted.alpha_bar(t, n), rtol=1e-9, atol=1e-12)
+  if n > 1:
+    assert np.all(level > t)  # more views -> noisier at the same t
+  np.testing.assert_allclose(shifted.noise_level(np.array([0.0, 1.0]), n), [0.0, 1.0])
+  np.testing.assert_allclose(np.asarray(shifted.noise_level(jnp.asarray(t, jnp.float32), n)),
+                             level, atol=2e-4)
   a, s = shifted.alpha_sigma(jnp.asarray(t, jnp.float32), n)  # jnp path agrees with numpy
   np.testing.assert_allclose(np.asarray(a) ** 2, shifted.alpha_bar(t, n), atol=1e-5)
   np.testing.assert_allclose(np.asarray(a) ** 2 + np.asarray(s) ** 2, 1.0, atol=1e-6)

@@ -41,7 +41,8 @@ def test_diffusion_loss_weights_views_and_drops_references():
     return jnp.where(ref > 0.5, 1e3, 0.0) * jnp.ones_like(x_t)
 
   batch = _batch(np.random.default_rng(0), 2000, 3, h=4, w=4)
-  schedule = sched.NoiseSchedule(prediction="epsilon", zero_terminal_snr=False)
+  schedule = sched.NoiseSchedule(prediction="epsilon", zero_terminal_snr=False, logsnr_shift=0.0)
+
   def run(b, key):  # jitted: one compile instead of one per eager op
     loss, stats = losses.diffusion_loss(fake_unet, b, key, schedule, drop_prob=0.3)
     return loss, stats, seen["drop"], seen["t"]
