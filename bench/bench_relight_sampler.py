@@ -8,7 +8,7 @@ Two problems:
     sampler costs per NFE on this CPU); errors against a 1000-step DPM++
     reference run (`--quick`: 200 steps).
 Error: RMS of the final sample minus the reference. Seconds: wall time of one
-solve after compilation (UNet: a jitted guided evaluation per step driven by a
+solve after compilation (gaussian: best of 5) (UNet: a jitted guided evaluation per step driven by a
 Python loop, so every step count reuses one compile).
 
   python bench/bench_relight_sampler.py [--quick] [--plot out.png]
@@ -35,9 +35,12 @@ def gaussian_rows(schedule, steps_list, ref_steps, dim, num_views):
     p = sampling.plan(schedule, num_views, name, steps)
     fn = jax.jit(lambda x: sampling.solve(denoise, x, p, final_denoise=False))
     fn(x_init).block_until_ready()
-    t0 = time.perf_counter()
-    out = np.asarray(fn(x_init).block_until_ready(), np.float64)
-    secs = time.perf_counter() - t0
+    secs = []
+    for _ in range(5):  # best of 5: these solves take microseconds to milliseconds
+      t0 = time.perf_counter()
+      out = np.asarray(fn(x_init).block_until_ready(), np.float64)
+      secs.append(time.perf_counter() - t0)
+    secs = min(secs)
     exact = sampling.gaussian_flow(np.asarray(x_init, np.float64), p.alpha[0], p.sigma[0],
                                    p.alpha[-1], p.sigma[-1], mu, s)
     return out, exact, secs
