@@ -65,7 +65,8 @@ def interpolate(tables, x, resolutions):
   idx = idx + jnp.arange(num_levels, dtype=jnp.int32)[:, None] * table_size
   off = jnp.asarray(_CORNER_OFFSETS, frac.dtype)
   w = jnp.prod(jnp.where(off == 1, frac[:, :, None, :], 1. - frac[:, :, None, :]), -1)
-  feats = jnp.take(tables.reshape((-1, tables.shape[-1])), idx, axis=0)  # [P, L, 8, F]
+  # Indices are in range by construction; skipping the bounds mask is ~2x faster on CPU.
+  feats = tables.reshape((-1, tables.shape[-1])).at[idx].get(mode='promise_in_bounds')
   return jnp.sum(w[..., None] * feats.astype(w.dtype), axis=2)
 
 

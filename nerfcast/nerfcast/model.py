@@ -113,7 +113,7 @@ class NerfCastConfig:
   cast_reflections: bool = True
   num_cone_rays: int = 5
   num_secondary_samples: int = 16
-  secondary_num_multisamples: int = 6
+  secondary_num_multisamples: int = 1  # the erf blur already carries the cone footprint
   secondary_near: float = 0.02
   secondary_far: float = 100.
   cone_origin: str = 'footprint'
