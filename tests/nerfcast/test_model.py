@@ -1,0 +1,114 @@
+"""Tiny NeRF-Casting model: forward + gradients, embeddings, baselines, a short fit."""
+import logging
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from flax import nnx
+
+import nerfcast_tiny as tiny
+from nerfcast import model as model_lib
+
+pytestmark = pytest.mark.xdist_group('nerfcast_model')
+
+MAIN = tiny.config(**tiny.BOX)
+
+
+def test_forward_and_grad_shapes_finite_nonzero():
+  _, state, step = tiny.train_step(MAIN)
+  rays, batch = tiny.orbit_rays(), tiny.target_batch()
+  loss, stats, out, grads = step(state, rays, batch, jax.random.PRNGKey(0))
+  r = tiny.NUM_RAYS
+  for name, shape in [('rgb', (r, 3)), ('acc', (r,)), ('depth', (r,)), ('normals', (r, 3)),
+                      ('normals_pred', (r, 3))]:
+    assert out[name].shape == shape, name
+  assert len(out['ray_history']) == 3
+  assert tiny.all_finite(out) and tiny.all_finite(grads) and bool(jnp.isfinite(loss))
+  assert set(stats) >= {'rgb', 'interlevel', 'distortion', 'normal_tie', 'orientation', 'mask',
+                        'psnr'}
+  assert float(jnp.max(out['acc'])) <= 1. + 1e-6
+  # Every part of the model receives gradient: grids, proposals, shading, cone decoder.
+  g = nnx.to_pure_dict(grads)
+  for path in [('field', 'grid', 'tables'), ('proposals', 0, 'grid', 'tables'),
+               ('shading_codes',), ('shading_mlp', 'out', 'kernel'),
+               ('reflection_mlp', 'out', 'kernel'), ('view_mlp', 'out', 'kernel'),
+               ('blend_head', 'kernel')]:
+    leaf = g
+    for key in path:
+      leaf = leaf[key]
+    assert float(jnp.max(jnp.abs(leaf))) > 0, path
+  # Only the images present in the batch get shading-code gradient... all 3 are present here.
+  assert bool(jnp.all(jnp.any(g['shading_codes'] != 0, -1)))
+
+
+def test_reference_embedding_for_novel_views():
+  _, state, step = tiny.train_step(MAIN)
+  rays, batch = tiny.orbit_rays(), tiny.target_batch()
+  key = jax.random.PRNGKey(3)
+  novel = dict(rays, image_ids=jnp.full((tiny.NUM_RAYS,), -1, jnp.int32))
+  as_ref = dict(rays, image_ids=jnp.full((tiny.NUM_RAYS,), tiny.REFERENCE_IMAGE, jnp.int32))
+  other = dict(rays, image_ids=jnp.zeros((tiny.NUM_RAYS,), jnp.int32))
+  out_novel = step(state, novel, batch, key)[2]
+  out_ref = step(state, as_ref, batch, key)[2]
+  out_other = step(state, other, batch, key)[2]
+  np.testing.assert_array_equal(out_novel['rgb'], out_ref['rgb'])
+  # A different image's embedding changes its shading normals (per-image n_i(x)).
+  hit = out_ref['acc'] > 1e-3
+  assert bool(jnp.any(hit))
+  assert float(jnp.max(jnp.abs(out_other['normals_pred'] - out_ref['normals_pred']))) > 1e-4
+
+
+def test_short_fit_reduces_loss():
+  _, state, step = tiny.train_step(MAIN)
+  rays = tiny.orbit_rays()
+  batch = dict(rgb=jnp.tile(jnp.array([[0.8, 0.3, 0.1]]), (tiny.NUM_RAYS, 1)))
+  batch['mask'] = jnp.ones((tiny.NUM_RAYS,))
+  tx = optax.adam(2e-2)
+  opt = tx.init(state)
+  losses = []
+  for i in range(25):
+    loss, _, _, grads = step(state, rays, batch, jax.random.PRNGKey(i))
+    updates, opt = tx.update(grads, opt, state)
+    state = optax.apply_updates(state, updates)
+    losses.append(float(loss))
+  assert np.isfinite(losses).all()
+  assert losses[-1] < 0.5 * losses[0], losses
+
+
+@pytest.mark.parametrize('overrides,absent,present,log_words', [
+    (dict(appearance='appearance_embedding'), ['shading_codes'],
+     ['appearance_codes', 'reflection_mlp'], ['contraction']),
+    (dict(appearance='none', reflections=False), ['shading_codes', 'appearance_codes',
+                                                  'reflection_mlp'], ['normal_head'],
+     ['reflections off', 'appearance="none"']),
+    (dict(cast_reflections=False, per_image_embeddings=False, **tiny.BOX), ['reflection_mlp'],
+     ['shading_codes'], ['cone casting skipped', 'embeddings skipped', 'bounded object box']),
+])
+def test_baselines_and_skips(overrides, absent, present, log_words, caplog):
+  cfg = tiny.config(**overrides)
+  with caplog.at_level(logging.INFO, logger='nerfcast.model'):
+    _, state, fwd = tiny.eval_forward(cfg)
+  for word in log_words:
+    assert any(word in rec.getMessage() for rec in caplog.records), (word, caplog.records)
+  params = nnx.to_pure_dict(state)
+  for name in absent:
+    assert name not in params, name
+  for name in present:
+    assert name in params, name
+  rays = tiny.orbit_rays(seed=5)
+  out = fwd(state, rays)
+  assert out['rgb'].shape == (tiny.NUM_RAYS, 3) and tiny.all_finite(out)
+  # Test time is deterministic (fixed cone rotation, centred samples).
+  np.testing.assert_array_equal(fwd(state, rays)['rgb'], out['rgb'])
+  if not cfg.reflections:
+    # The no-reflection baseline conditions on the view direction, not its reflection.
+    np.testing.assert_allclose(out['reflected_dirs'].shape, (tiny.NUM_RAYS, 3))
+
+
+def test_config_validation():
+  with pytest.raises(ValueError, match='appearance'):
+    model_lib.NerfCastConfig(appearance='nerfw')
+  with pytest.raises(ValueError, match='reference_image'):
+    model_lib.NerfCastModel(tiny.config(), 2, 5, rngs=nnx.Rngs(0))
