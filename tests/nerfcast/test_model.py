@@ -67,11 +67,15 @@ def test_short_fit_reduces_loss():
   batch['mask'] = jnp.ones((tiny.NUM_RAYS,))
   tx = optax.adam(2e-2)
   opt = tx.init(state)
+
+  @jax.jit
+  def update(grads, opt, state):
+    updates, opt = tx.update(grads, opt, state)
+    return optax.apply_updates(state, updates), opt
   losses = []
   for i in range(25):
     loss, _, _, grads = step(state, rays, batch, jax.random.PRNGKey(i))
-    updates, opt = tx.update(grads, opt, state)
-    state = optax.apply_updates(state, updates)
+    state, opt = update(grads, opt, state)
     losses.append(float(loss))
   assert np.isfinite(losses).all()
   assert losses[-1] < 0.5 * losses[0], losses
