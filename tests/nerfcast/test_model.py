@@ -106,9 +106,8 @@ def test_baselines_and_skips(overrides, absent, present, log_words, caplog):
   assert out['rgb'].shape == (tiny.NUM_RAYS, 3) and tiny.all_finite(out)
   # Test time is deterministic (fixed cone rotation, centred samples).
   np.testing.assert_array_equal(fwd(state, rays)['rgb'], out['rgb'])
-  if not cfg.reflections:
-    # The no-reflection baseline conditions on the view direction, not its reflection.
-    np.testing.assert_allclose(out['reflected_dirs'].shape, (tiny.NUM_RAYS, 3))
+  # Without cone casting there is no reflected colour at all.
+  assert ('reflected_rgb' in out) == cfg.casts_cones
 
 
 def test_config_validation():
