@@ -12,6 +12,13 @@ _ROOT = os.path.dirname(os.path.abspath(__file__))
 for _member in ("launch", "datagen", "relight", "nerfcast", "eval"):
   sys.path.insert(0, os.path.join(_ROOT, _member))
 
+# Test helper modules (tests/<stage>/*_reference.py etc.) import by bare name; the
+# importlib import mode does not put test folders on sys.path, so we do.
+for _tests in sorted(os.listdir(os.path.join(_ROOT, "tests"))):
+  _dir = os.path.join(_ROOT, "tests", _tests)
+  if os.path.isdir(_dir) and not _tests.startswith(("_", ".")):
+    sys.path.append(_dir)
+
 os.environ.setdefault("JAX_NUM_CPU_DEVICES", "8")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # Tests that shell out to the CLIs get the same view of the tree.
