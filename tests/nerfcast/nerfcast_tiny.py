@@ -50,9 +50,14 @@ def target_batch(num_rays=NUM_RAYS, seed=0):
               mask=jnp.asarray(rng.uniform(size=num_rays) > 0.5, jnp.float32))
 
 
-@functools.lru_cache(maxsize=None)
 def train_step(cfg, compute_dtype_name='float32'):
   """-> (graphdef, initial state, jitted step(state, rays, batch, key) -> loss, stats, out, grads)."""
+  # One cache key however the dtype is passed (lru_cache keys on the call's spelling).
+  return _train_step(cfg, compute_dtype_name)
+
+
+@functools.lru_cache(maxsize=None)
+def _train_step(cfg, compute_dtype_name):
   compute_dtype = jnp.dtype(compute_dtype_name)
   model = model_lib.NerfCastModel(cfg, NUM_IMAGES, REFERENCE_IMAGE, rngs=nnx.Rngs(0))
   graphdef, state = nnx.split(model)
