@@ -1,0 +1,230 @@
+"""Ray datasets from a scene folder (the eval scene format).
+
+Which images a run fits is `image_set`: None for each training frame's own
+image (the raw, variously lit photos: the baselines' input), the name of an
+`extra_images` set of the same frames (e.g. "relit_gt": ground-truth relit
+views), or, for relight's harmonised output, that output scene folder itself
+passed as the scene (relight writes a full scene). Test views are always the
+test frames' own images: they are lit like the reference frame.
+
+Determinism: the ray order of epoch e is a permutation drawn from
+numpy's PCG64 seeded with (seed, e), and batch s covers positions
+[s*B, (s+1)*B) of the concatenated epochs. The iterator's whole state is
+therefore (seed, next step): saved with every checkpoint, it makes a resumed
+run read exactly the batches an uninterrupted one would. Hosts read disjoint,
+contiguous slices of every global batch (sharding.local_batch_slice), so the
+global batch does not depend on the number of hosts.
+
+Near/far: the scene's bounds (sphere, or the sphere around a box) enlarged by
+`bounds_margin`; rays run from where that sphere starts (at least `min_near`)
+to where it ends, measured along the ray from its distance to the centre
+(|o - c| -/+ r: the same interval for every ray of a camera, so rays that miss
+the sphere still get a valid, empty interval). Without a bounded box the far
+plane moves out to |o - c| + r * `unbounded_far_factor` for scene contraction.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+
+import gin
+import numpy as np
+
+from eval import cameras
+from eval import scene as scene_lib
+from eval.errors import InputError
+
+log = logging.getLogger(__name__)
+
+RAY_KEYS = ("origins", "directions", "radii", "image_ids", "near", "far")
+
+
+@gin.configurable
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+  image_set: str | None = None      # None: frames' own images; else an extra_images set name
+  color_space: str = "srgb"         # the space the field is fit in (and metrics are taken in)
+  background: tuple[float, float, float] = (0.0, 0.0, 0.0)  # known background where masks exist
+  bounds_margin: float = 1.1
+  min_near: float = 0.02
+  unbounded_far_factor: float = 10.0
+  seed: int = 0
+
+
+def bounding_sphere(scene: scene_lib.Scene) -> tuple[np.ndarray, float]:
+  """Centre [3] and radius of the sphere enclosing the scene's bounds."""
+  b = scene.bounds
+  if b.type == "box":
+    lo, hi = b.box()
+    return (lo + hi) / 2.0, float(np.linalg.norm(hi - lo) / 2.0)
+  return np.asarray(b.center, np.float64), float(b.radius)
+
+
+def near_far(origins: np.ndarray, center: np.ndarray, radius: float, config: DataConfig,
+             bounded: bool) -> tuple[np.ndarray, np.ndarray]:
+  """Per-ray near/far [..., 1] from the origin's distance to the bounding sphere."""
+  dist = np.linalg.norm(origins - center, axis=-1, keepdims=True)
+  r = radius * config.bounds_margin
+  near = np.maximum(dist - r, config.min_near)
+  far = dist + (r if bounded else radius * config.unbounded_far_factor)
+  return near.astype(np.float32), np.maximum(far, near + 1e-3).astype(np.float32)
+
+
+def camera_rays(intrinsics: np.ndarray, camera_to_world: np.ndarray, height: int, width: int,
+                image_ids, center, radius, config: DataConfig, bounded: bool) -> dict:
+  """Ray dict [N, H, W, ...] for N cameras, in the model's input format."""
+  rays = cameras.pixel_rays(intrinsics, camera_to_world, height, width)
+  near, far = near_far(rays["origins"], center, radius, config, bounded)
+  ids = np.broadcast_to(np.asarray(image_ids, np.int32).reshape(-1, 1, 1), near.shape[:-1])
+  return {**rays, "near": near, "far": far, "image_ids": np.ascontiguousarray(ids)}
+
+
+@dataclasses.dataclass
+class SplitRays:
+  """One split's images and rays, per image [N, H, W, ...]."""
+  names: list[str]
+  rays: dict
+  rgb: np.ndarray
+  mask: np.ndarray | None
+
+  @property
+  def shape(self) -> tuple[int, int, int]:
+    return self.rgb.shape[:3]
+
+
+class SceneData:
+  """Train and test rays of a scene; see the module docstring."""
+
+  def __init__(self, scene_dir, config: DataConfig | None = None, *, bounded: bool | None = None,
+               load_test: bool = True):
+    self.config = config or DataConfig()
+    self.scene = scene_lib.load_scene(scene_dir)
+    self.center, self.radius = bounding_sphere(self.scene)
+    train = scene_lib.load_split(self.scene, "train", image_set=self.config.image_set,
+                                 color_space=self.config.color_space, background=self.config.background)
+    self.has_masks = train.masks is not None
+    self.bounded = self.has_masks if bounded is None else bounded
+    self.reference_index = train.reference_index
+    self.train_split = train
+    self.test_split = None
+    if load_test and self.scene.frames_in("test"):
+      self.test_split = scene_lib.load_split(self.scene, "test", color_space=self.config.color_space,
+                                             background=self.config.background)
+    self.set_bounded(self.bounded)
+
+  def set_bounded(self, bounded: bool) -> None:
+    """(Re)computes the rays for a bounded box (True) or scene contraction (False)."""
+    self.bounded = bool(bounded)
+    self.train = self._split_rays(self.train_split, np.arange(len(self.train_split.names)))
+    self.test = None
+    if self.test_split is not None:
+      self.test = self._split_rays(self.test_split, np.full(len(self.test_split.names), self.reference_index))
+
+  @property
+  def num_images(self) -> int:
+    return len(self.train.names)
+
+  def _split_rays(self, split: scene_lib.SplitData, image_ids) -> SplitRays:
+    rays = camera_rays(split.intrinsics, split.camera_to_world, split.height, split.width, image_ids,
+                       self.center, self.radius, self.config, self.bounded)
+    return SplitRays(split.names, rays, split.images, split.masks)
+
+  def turntable_rays(self, num_frames: int, height: int | None = None, width: int | None = None) -> dict:
+    """Rays [F, H, W, ...] of cameras orbiting the bounds centre about world up.
+
+    Distance and elevation are the training cameras' means; intrinsics the
+    reference frame's (scaled when another size is asked for).
+    """
+    up = np.asarray(self.scene.world_up, np.float64)
+    up /= np.linalg.norm(up)
+    eyes = self.train_split.camera_to_world[:, :3, 3].astype(np.float64) - self.center
+    dist = float(np.mean(np.linalg.norm(eyes, axis=-1)))
+    elevation = float(np.mean(np.arcsin(np.clip((eyes @ up) / np.linalg.norm(eyes, axis=-1), -1, 1))))
+    a = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(up, a)
+    h = height or self.train_split.height
+    w = width or self.train_split.width
+    k = self.train_split.intrinsics[self.reference_index].astype(np.float64).copy()
+    k[0] *= w / self.train_split.width
+    k[1] *= h / self.train_split.height
+    c2ws = []
+    for t in np.linspace(0, 2 * np.pi, num_frames, endpoint=False):
+      direction = np.cos(elevation) * (np.cos(t) * a + np.sin(t) * b) + np.sin(elevation) * up
+      c2ws.append(cameras.look_at(self.center + dist * direction, self.center, up))
+    c2ws = np.stack(c2ws)
+    return camera_rays(np.repeat(k[None], num_frames, 0), c2ws, h, w,
+                       np.full(num_frames, self.reference_index), self.center, self.radius,
+                       self.config, self.bounded)
+
+
+def flatten(rays: dict) -> dict:
+  """[N, H, W, ...] -> [N*H*W, ...] for every leaf."""
+  n = int(np.prod(rays["image_ids"].shape))
+  return {k: np.ascontiguousarray(v.reshape((n,) + v.shape[len(rays["image_ids"].shape):])) for k, v in rays.items()}
+
+
+class RayBatches:
+  """Deterministic, resumable batches of training rays.
+
+  `batch(step)` is a pure function of (seed, step); the iterator merely keeps
+  the next step, which `state()` / `RayBatches(..., state=...)` save and restore.
+  Each host gets only its slice of the global batch (`local` positions).
+  """
+
+  def __init__(self, data: SceneData, batch_size: int, *, local: slice | None = None,
+               state: dict | None = None):
+    split = data.train
+    flat = flatten(split.rays)
+    flat["rgb"] = split.rgb.reshape(-1, 3)
+    if split.mask is not None:
+      flat["mask"] = split.mask.reshape(-1)
+    self.arrays = flat
+    self.num_rays = flat["rgb"].shape[0]
+    self.batch_size = int(batch_size)
+    self.seed = int(data.config.seed)
+    self.local = local or slice(0, self.batch_size)
+    self.next_step = 0
+    self._perms: dict[int, np.ndarray] = {}
+    if state is not None:
+      self.restore(state)
+
+  def _perm(self, epoch: int) -> np.ndarray:
+    if epoch not in self._perms:
+      if len(self._perms) > 2:
+        self._perms.pop(min(self._perms))
+      self._perms[epoch] = np.random.default_rng([self.seed, epoch]).permutation(self.num_rays)
+    return self._perms[epoch]
+
+  def indices(self, step: int) -> np.ndarray:
+    """Ray indices of this host's part of global batch `step`."""
+    pos = step * self.batch_size + np.arange(self.batch_size)[self.local]
+    epochs, offsets = np.divmod(pos, self.num_rays)
+    out = np.empty_like(pos)
+    for e in np.unique(epochs):
+      sel = epochs == e
+      out[sel] = self._perm(int(e))[offsets[sel]]
+    return out
+
+  def batch(self, step: int) -> dict:
+    idx = self.indices(step)
+    return {k: v[idx] for k, v in self.arrays.items()}
+
+  def __iter__(self):
+    return self
+
+  def __next__(self) -> dict:
+    b = self.batch(self.next_step)
+    self.next_step += 1
+    return b
+
+  def state(self) -> dict:
+    return {"seed": self.seed, "next_step": int(self.next_step), "batch_size": self.batch_size,
+            "num_rays": int(self.num_rays)}
+
+  def restore(self, state: dict) -> None:
+    for key, mine in (("seed", self.seed), ("batch_size", self.batch_size), ("num_rays", self.num_rays)):
+      if key in state and int(state[key]) != mine:
+        raise InputError("<checkpoint data state>", f"saved {key}={state[key]} but this run has {key}={mine}")
+    self.next_step = int(state["next_step"])

@@ -1,0 +1,194 @@
+"""Trainer: 1-device vs 8-device parity, kill -9 resume, gin errors, run outputs."""
+import csv
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+from flax import nnx
+
+import _train_standin
+
+_train_standin.install()
+
+from eval.toy_scene import write_toy_scene  # noqa: E402
+from nerfcast import data as data_lib  # noqa: E402
+from nerfcast import train as train_lib  # noqa: E402
+from nerfcast.model import NerfCastConfig  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+  root = tmp_path_factory.mktemp("toy") / "scene"
+  write_toy_scene(root, num_train=4, num_test=2, size=16)
+  return root
+
+
+def _small_model_config():
+  return NerfCastConfig()
+
+
+def _params(trainer):
+  return jax.tree.map(np.asarray, nnx.to_pure_dict(trainer.state["model"]))
+
+
+def test_one_device_and_eight_device_mesh_agree(toy):
+  assert len(jax.devices()) >= 8, "conftest should give 8 CPU devices"
+  results = {}
+  for n in (1, 8):
+    cfg = train_lib.TrainConfig(max_steps=4, batch_size=128, num_devices=n, lr_warmup_steps=1)
+    trainer = train_lib.Trainer(toy, train_config=cfg, model_config=_small_model_config(), load_test=False)
+    assert trainer.mesh.devices.size == n
+    losses = [float(trainer.train_step()["loss"]) for _ in range(4)]
+    # The batch really is split: each device holds batch_size / n rays.
+    batch = train_lib.sharding.shard_batch(trainer.batches.batch(0), trainer.mesh)
+    assert {s.data.shape[0] for s in batch["rgb"].addressable_shards} == {128 // n}
+    results[n] = (losses, _params(trainer))
+  (l1, p1), (l8, p8) = results[1], results[8]
+  np.testing.assert_allclose(l8, l1, rtol=1e-5)
+  assert l1[-1] != l1[0]  # training moved: the comparison is not between two initial states
+  flat1, flat8 = jax.tree.leaves(p1), jax.tree.leaves(p8)
+  for a, b in zip(flat1, flat8):
+    np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
+
+
+def test_batches_are_a_deterministic_function_of_seed_and_step(toy):
+  data = data_lib.SceneData(toy, load_test=False)
+  whole = data_lib.RayBatches(data, 100)
+  n = whole.num_rays
+  seen = np.concatenate([whole.indices(s) for s in range(-(-n // 100))])[:n]
+  assert sorted(seen.tolist()) == list(range(n))  # one epoch visits each ray once
+  # Two hosts, each taking half of every batch, together read the one-host batch.
+  halves = [data_lib.RayBatches(data, 100, local=slice(0, 50)), data_lib.RayBatches(data, 100, local=slice(50, 100))]
+  for step in (0, 3, 17):
+    np.testing.assert_array_equal(np.concatenate([h.indices(step) for h in halves]), whole.indices(step))
+  resumed = data_lib.RayBatches(data, 100, state={"seed": 0, "next_step": 5})
+  np.testing.assert_array_equal(next(resumed)["rgb"], whole.batch(5)["rgb"])
+  other_seed = data_lib.RayBatches(data_lib.SceneData(toy, data_lib.DataConfig(seed=1), load_test=False), 100)
+  assert not np.array_equal(other_seed.indices(0), whole.indices(0))
+
+
+# ------------------------------------------------------------------- gin errors
+
+
+def test_bad_gin_bindings_give_a_clear_error(toy, tmp_path, capsys):
+  with pytest.raises(train_lib.GinConfigError, match="max_stepz"):
+    train_lib.parse_gin([], ["TrainConfig.max_stepz = 3"])
+  with pytest.raises(train_lib.GinConfigError, match="NoSuchThing"):
+    train_lib.parse_gin([], ["NoSuchThing.x = 1"])
+  with pytest.raises(train_lib.GinConfigError, match="does not exist"):
+    train_lib.parse_gin([str(tmp_path / "missing.gin")], [])
+  with pytest.raises(train_lib.GinConfigError, match="bindings"):
+    train_lib.parse_gin([], ["TrainConfig.max_steps = = 3"])
+  rc = train_lib.main(["--scene", str(toy), "--out", str(tmp_path / "run"), "--no_progress",
+                       "--gin_bindings", "TrainConfig.batch_sise = 8"])
+  assert rc == 2
+  err = capsys.readouterr().err
+  assert "batch_sise" in err and "error:" in err
+  assert not (tmp_path / "run" / "checkpoints").exists()  # nothing half-started
+  train_lib.parse_gin([], [])
+
+
+def test_bad_scene_gives_input_error(tmp_path, capsys):
+  rc = train_lib.main(["--scene", str(tmp_path / "nope"), "--out", str(tmp_path / "run"), "--no_progress"])
+  assert rc == 2
+  assert "scene.json" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------- kill -9 and resume
+
+_RUNNER = ("import sys; sys.path.insert(0, {here!r}); import _train_standin; _train_standin.install(); "
+           "from nerfcast.train import main; sys.exit(main(sys.argv[1:]))")
+
+
+def _train_cmd(scene, out, steps):
+  bindings = [f"TrainConfig.max_steps = {steps}", "TrainConfig.batch_size = 2048", "TrainConfig.checkpoint_every = 5",
+              "TrainConfig.keep_checkpoints = 3", "TrainConfig.eval_every = 0", "TrainConfig.log_every = 1",
+              "TrainConfig.eval_lpips = False"]
+  return [sys.executable, "-c", _RUNNER.format(here=str(HERE)), "--scene", str(scene), "--out", str(out),
+          "--no_progress", "--gin_configs", str(ROOT / "gin_configs/nerfcast/cpu_small.gin"),
+          "--gin_bindings", *bindings]
+
+
+def _env():
+  env = dict(os.environ)
+  env["JAX_NUM_CPU_DEVICES"] = "2"
+  return env
+
+
+def _finished_steps(run):
+  ckpt = Path(run) / "checkpoints"
+  return sorted(int(p.name) for p in ckpt.iterdir() if p.name.isdigit()) if ckpt.exists() else []
+
+
+def _restore_raw(run, step):
+  with ocp.CheckpointManager((Path(run) / "checkpoints").absolute()) as mgr:
+    r = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()))
+  return r["state"], r["meta"]
+
+
+@pytest.mark.slow
+def test_resume_after_kill_9_continues_identically(toy, tmp_path):
+  steps = 40
+  straight = tmp_path / "straight"
+  subprocess.run(_train_cmd(toy, straight, steps), check=True, env=_env(), capture_output=True, timeout=300)
+
+  killed = tmp_path / "killed"
+  proc = subprocess.Popen(_train_cmd(toy, killed, steps), env=_env(), stdout=subprocess.DEVNULL,
+                          stderr=subprocess.DEVNULL)
+  deadline = time.time() + 240
+  while not _finished_steps(killed) and time.time() < deadline and proc.poll() is None:
+    time.sleep(0.01)
+  proc.send_signal(signal.SIGKILL)
+  proc.wait()
+  at_kill = _finished_steps(killed)
+  assert at_kill and at_kill[-1] < steps, f"kill came too late to test resuming (checkpoints {at_kill})"
+  subprocess.run(_train_cmd(toy, killed, steps), check=True, env=_env(), capture_output=True, timeout=300)
+
+  state_a, meta_a = _restore_raw(straight, steps)
+  state_b, meta_b = _restore_raw(killed, steps)
+  assert meta_a["step"] == meta_b["step"] == steps
+  assert meta_a["data"] == meta_b["data"]
+  leaves_a, leaves_b = jax.tree.leaves(state_a), jax.tree.leaves(state_b)
+  assert len(leaves_a) == len(leaves_b) > 0
+  for a, b in zip(leaves_a, leaves_b):
+    np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-6, atol=1e-7)
+  # The logged final loss matches too, and the metrics log has one row per eval (no duplicate rows).
+  rows_a = list(csv.DictReader(open(straight / "metrics.csv")))
+  rows_b = list(csv.DictReader(open(killed / "metrics.csv")))
+  assert [r["step"] for r in rows_a] == [r["step"] for r in rows_b] == [str(steps)]
+  np.testing.assert_allclose(float(rows_b[-1]["train_loss"]), float(rows_a[-1]["train_loss"]), rtol=1e-6)
+
+
+# ------------------------------------------------------------------- run outputs
+
+
+def test_run_writes_config_metrics_and_plot(toy, tmp_path):
+  train_lib.parse_gin([str(ROOT / "gin_configs/nerfcast/cpu_small.gin")],
+                      ["TrainConfig.max_steps = 6", "TrainConfig.batch_size = 64", "TrainConfig.eval_every = 3",
+                       "TrainConfig.checkpoint_every = 3", "TrainConfig.eval_lpips = False", "TrainConfig.num_devices = 1"])
+  run = tmp_path / "run"
+  final = train_lib.train(toy, run, progress=False)
+  assert np.isfinite(final["psnr"])
+  rows = list(csv.DictReader(open(run / "metrics.csv")))
+  assert [int(r["step"]) for r in rows] == [3, 6]
+  assert float(rows[1]["train_seconds"]) >= float(rows[0]["train_seconds"]) > 0
+  assert (run / "psnr_vs_time.png").stat().st_size > 1000
+  config = (run / "config.gin").read_text()
+  assert "TrainConfig.max_steps = 6" in config and "DataConfig.color_space" in config
+  import json
+  info = json.loads((run / "run_info.json").read_text())
+  assert any("cast_reflections" in s for s in info["skips"])  # toy scene is marked 'standard'
+  assert any("bounded_box" in s for s in info["skips"])       # and has masks
+  assert _finished_steps(run) == [3, 6]
+  train_lib.parse_gin([], [])
