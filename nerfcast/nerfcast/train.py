@@ -91,7 +91,8 @@ class TrainConfig:
   keep_checkpoints: int = 2
   eval_every: int = 200            # 0: only at the end
   eval_views: int | None = None    # test views in periodic evals (None: all; the final eval uses all)
-  eval_lpips: bool = True          # LPIPS in the final eval (eval.metrics)
+  eval_lpips: bool = True          # LPIPS in the final eval (eval.lpips)
+  eval_at_end: bool = True         # full test-view eval after the last step
   render_chunk: int = 4096
   log_every: int = 10
   max_train_seconds: float | None = None  # stop once the training clock passes this
@@ -127,19 +128,13 @@ def mse_to_psnr(mse):
 
 
 def image_metrics(pred: np.ndarray, gt: np.ndarray, *, lpips: bool) -> dict:
-  """Per-image PSNR/SSIM(/LPIPS) of [B, H, W, 3] in [0, 1] through eval.metrics.
-
-  Falls back to a local PSNR only while eval.metrics is not in this checkout.
-  """
+  """Per-image PSNR/SSIM(/LPIPS-alex) of [B, H, W, 3] in [0, 1] through eval's metrics."""
   pred, gt = np.clip(pred, 0, 1).astype(np.float32), np.clip(gt, 0, 1).astype(np.float32)
-  try:
-    from eval import metrics
-  except ImportError:
-    mse = np.mean((pred - gt) ** 2, axis=(1, 2, 3))
-    return {"psnr": -10.0 * np.log10(np.maximum(mse, 1e-12))}
+  from eval import lpips as lpips_lib
+  from eval import metrics
   out = {"psnr": np.asarray(metrics.psnr(pred, gt)), "ssim": np.asarray(metrics.ssim(pred, gt))}
   if lpips:
-    out["lpips"] = np.asarray(metrics.lpips(pred, gt))
+    out["lpips"] = np.asarray(lpips_lib.lpips(pred, gt))
   return out
 
 
@@ -378,7 +373,7 @@ def train(scene_dir, run_dir, *, image_set: str | None = None, progress: bool = 
     row = {"step": trainer.step, **{k: f"{v:.3f}" for k, v in trainer.clocks.items()},
            "train_loss": f"{last['train_loss']:.6g}", "train_psnr": f"{last['train_psnr']:.4f}"}
     result = {}
-    if has_test:
+    if has_test and (config.eval_at_end or not final):
       result = trainer.evaluate(None if final else eval_views, lpips=final and config.eval_lpips)
       row.update({f"test_{k}": f"{v:.5f}" for k, v in result.items()})
     if rows and int(rows[-1]["step"]) == trainer.step:

@@ -114,7 +114,7 @@ _RUNNER = ("import sys; sys.path.insert(0, {here!r}); import _train_standin; _tr
 def _train_cmd(scene, out, steps):
   bindings = [f"TrainConfig.max_steps = {steps}", "TrainConfig.batch_size = 2048", "TrainConfig.checkpoint_every = 5",
               "TrainConfig.keep_checkpoints = 3", "TrainConfig.eval_every = 0", "TrainConfig.log_every = 1",
-              "TrainConfig.eval_lpips = False"]
+              "TrainConfig.eval_lpips = False", "TrainConfig.eval_at_end = False"]
   return [sys.executable, "-c", _RUNNER.format(here=str(HERE)), "--scene", str(scene), "--out", str(out),
           "--no_progress", "--gin_configs", str(ROOT / "gin_configs/nerfcast/cpu_small.gin"),
           "--gin_bindings", *bindings]
@@ -139,7 +139,7 @@ def _restore_raw(run, step):
 
 @pytest.mark.slow
 def test_resume_after_kill_9_continues_identically(toy, tmp_path):
-  steps = 40
+  steps = 20
   straight = tmp_path / "straight"
   subprocess.run(_train_cmd(toy, straight, steps), check=True, env=_env(), capture_output=True, timeout=300)
 

@@ -1,0 +1,98 @@
+"""Render CLI: test views named after test frames, depth/normal maps, turntable mp4, chunking."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import _train_standin
+
+_train_standin.install()
+
+from eval import imageio  # noqa: E402
+from eval.scene import load_scene  # noqa: E402
+from eval.toy_scene import write_toy_scene  # noqa: E402
+from nerfcast import data as data_lib  # noqa: E402
+from nerfcast import render_cli  # noqa: E402
+from nerfcast import train as train_lib  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+  base = tmp_path_factory.mktemp("render")
+  scene = base / "scene"
+  write_toy_scene(scene, num_train=4, num_test=2, size=24)
+  train_lib.parse_gin([str(ROOT / "gin_configs/nerfcast/cpu_small.gin")],
+                      ["TrainConfig.max_steps = 30", "TrainConfig.batch_size = 256", "TrainConfig.eval_every = 0",
+                       "TrainConfig.checkpoint_every = 0", "TrainConfig.eval_lpips = False",
+                       "TrainConfig.num_devices = 2"])
+  run = base / "run"
+  train_lib.train(scene, run, progress=False)
+  train_lib.parse_gin([], [])
+  return scene, run
+
+
+def test_render_cli_writes_views_maps_and_video(trained, tmp_path):
+  scene_dir, run = trained
+  out = tmp_path / "out"
+  rc = render_cli.main(["--run", str(run), "--scene", str(scene_dir), "--out", str(out),
+                        "--turntable_frames", "6", "--fps", "6", "--chunk", "128", "--num_devices", "2"])
+  assert rc == 0
+  scene = load_scene(scene_dir)
+  names = [f.name for f in scene.frames_in("test")]
+  assert sorted(p.stem for p in (out / "test_preds").glob("*.png")) == sorted(names)
+  for name in names:
+    pred = imageio.read_image(out / "test_preds" / f"{name}.png")
+    assert pred.shape[:2] == (24, 24) and np.all((pred >= 0) & (pred <= 1))
+    depth = imageio.read_image(out / "depth" / f"{name}.png")
+    assert depth.shape[:2] == (24, 24)
+    normals = imageio.read_image(out / "normals" / f"{name}.png")
+    assert normals.shape[:2] == (24, 24)
+  info = json.loads((out / "render_info.json").read_text())
+  assert info["step"] == 30 and info["test_frames"] == names
+  import imageio.v2 as iio
+  reader = iio.get_reader(str(out / "turntable.mp4"), format="FFMPEG")
+  frames = [f for f in reader]
+  reader.close()
+  assert len(frames) == 6 and frames[0].shape[2] == 3
+  # The 24x24 frames were padded to the codec's 16-pixel blocks; the content is not constant.
+  assert frames[0].shape[:2] == (32, 32) and np.std(frames[0][:24, :24]) > 0
+
+
+def test_chunk_size_does_not_change_the_rendering(trained):
+  scene_dir, run = trained
+  trainer = train_lib.Trainer.from_run(run, scene_dir, num_devices=2)
+  fn = render_cli.make_render_chunk(trainer.model_graphdef, trainer.mesh)
+  rays = {k: v[0] for k, v in trainer.data.test.rays.items()}
+  small = render_cli.render_rays(fn, trainer.model_state, rays, trainer.mesh, chunk=50)  # ragged last chunk
+  whole = render_cli.render_rays(fn, trainer.model_state, rays, trainer.mesh, chunk=1024)
+  for k in whole:
+    np.testing.assert_allclose(small[k], whole[k], rtol=1e-5, atol=1e-6)
+  train_lib.parse_gin([], [])
+
+
+def test_turntable_cameras_orbit_the_bounds_centre(trained):
+  scene_dir, _ = trained
+  data = data_lib.SceneData(scene_dir)
+  rays = data.turntable_rays(8, 16, 16)
+  origins = rays["origins"][:, 0, 0]
+  centre = np.asarray(data.center)
+  eyes = data.train_split.camera_to_world[:, :3, 3]
+  np.testing.assert_allclose(np.linalg.norm(origins - centre, axis=-1),
+                             np.mean(np.linalg.norm(eyes - centre, axis=-1)), rtol=1e-5)
+  # The central pixel's ray passes through the centre (within the half-pixel offset of an even image).
+  d = rays["directions"][:, 8, 8]
+  to_centre = (centre - origins) / np.linalg.norm(centre - origins, axis=-1, keepdims=True)
+  assert np.all(np.sum(d * to_centre, -1) > 0.99)
+  # Eight distinct azimuths, equally spaced about world up (z).
+  az = np.sort(np.arctan2(origins[:, 1] - centre[1], origins[:, 0] - centre[0]))
+  np.testing.assert_allclose(np.diff(az), 2 * np.pi / 8, atol=1e-4)
+
+
+def test_normals_and_depth_to_unit():
+  n = np.array([[[0.0, 0.0, 2.0], [0.0, 0.0, 0.0]]])
+  np.testing.assert_allclose(render_cli.normals_to_unit(n), [[[0.5, 0.5, 1.0], [0.5, 0.5, 0.5]]])
+  d = render_cli.depth_to_unit(np.array([[1.0, 2.0, 5.0]]), np.array([1.0]), np.array([3.0]))
+  np.testing.assert_allclose(d, [[0.0, 0.5, 1.0]])
