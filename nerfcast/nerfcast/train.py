@@ -143,6 +143,23 @@ def _display(rgb: np.ndarray, color_space: str) -> np.ndarray:
   return np.clip(imageio.linear_to_srgb(np.clip(rgb, 0, None)) if color_space == "linear" else rgb, 0, 1)
 
 
+def fit_to_scene(model_config, data: data_lib.SceneData):
+  """Sets the model's box and background from the scene (fields it lacks are left alone).
+
+  The box is the scene bounds' box enlarged about its centre by DataConfig.bounds_margin;
+  the background is the colour the images were composited over.
+  """
+  names = {f.name for f in dataclasses.fields(model_config)}
+  changes = {}
+  if {"box_min", "box_max"} <= names:
+    lo, hi = data.scene.bounds.box()
+    mid, half = (lo + hi) / 2, (hi - lo) / 2 * data.config.bounds_margin
+    changes["box_min"], changes["box_max"] = tuple(map(float, mid - half)), tuple(map(float, mid + half))
+  if "background_rgb" in names and data.has_masks:
+    changes["background_rgb"] = tuple(map(float, data.config.background))
+  return dataclasses.replace(model_config, **changes)
+
+
 class Trainer:
   """Model, optimizer, data and jitted step of one run (in-process API; main() wraps it)."""
 
@@ -155,6 +172,7 @@ class Trainer:
     base_model_config = model_config if model_config is not None else model_lib.NerfCastConfig()
     self.data = data_lib.SceneData(scene_dir, data_config, load_test=load_test)
     self.model_config, self.skips = skips_lib.apply_skips(base_model_config, self.data, skip_config)
+    self.model_config = fit_to_scene(self.model_config, self.data)
     bounded = getattr(self.model_config, "bounded_box", self.data.bounded)
     if bounded != self.data.bounded:  # near/far follow the model's choice
       self.data.set_bounded(bounded)

@@ -1,0 +1,107 @@
+"""Ray data: near/far against analytic ray-sphere geometry, image sets, skips."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+import _train_standin
+
+_train_standin.install()
+
+from eval import imageio  # noqa: E402
+from eval.errors import InputError  # noqa: E402
+from eval.scene import load_scene, save_scene  # noqa: E402
+from eval.toy_scene import write_toy_scene  # noqa: E402
+from nerfcast import data as data_lib  # noqa: E402
+from nerfcast import skips  # noqa: E402
+from nerfcast.model import NerfCastConfig  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+  root = tmp_path_factory.mktemp("toy") / "scene"
+  write_toy_scene(root, num_train=4, num_test=2, size=16)
+  return root
+
+
+def test_near_far_enclose_the_bounds_for_every_ray(toy):
+  data = data_lib.SceneData(toy)
+  rays = data_lib.flatten(data.train.rays)
+  o, d = rays["origins"].astype(np.float64), rays["directions"].astype(np.float64)
+  c, r = np.asarray(data.center), data.radius
+  # Analytic ray / sphere intersection: every hit of the bounding sphere lies within [near, far].
+  b = np.sum((o - c) * d, -1)
+  disc = b * b - (np.sum((o - c) ** 2, -1) - r * r)
+  hit = disc > 0
+  assert hit.any() and (~hit).any()
+  t0, t1 = -b - np.sqrt(np.maximum(disc, 0)), -b + np.sqrt(np.maximum(disc, 0))
+  assert np.all(rays["near"][hit, 0] <= t0[hit] + 1e-5)
+  assert np.all(rays["far"][hit, 0] >= t1[hit] - 1e-5)
+  assert np.all(rays["near"] > 0) and np.all(rays["far"] > rays["near"])
+  np.testing.assert_allclose(np.linalg.norm(d, axis=-1), 1.0, atol=1e-5)
+  # Ray k of image i carries image id i; test rays carry the reference's id.
+  ids = data.train.rays["image_ids"]
+  assert np.all(ids == np.arange(4)[:, None, None])
+  assert np.all(data.test.rays["image_ids"] == data.reference_index)
+  # Unbounded (contraction): the far plane moves out.
+  data.set_bounded(False)
+  assert np.all(data_lib.flatten(data.train.rays)["far"] > rays["far"] * 2)
+
+
+def test_image_set_selects_the_extra_images_and_errors_name_the_file(toy, tmp_path):
+  import shutil
+  root = tmp_path / "scene"
+  shutil.copytree(toy, root)
+  scene = load_scene(root)
+  for f in scene.frames_in("train"):
+    imageio.write_png(root / "relit" / f"{f.name}.png", np.full((16, 16, 3), 0.25, np.float32))
+    f.extra_images["relit_gt"] = f"relit/{f.name}.png"
+  save_scene(scene)
+  raw = data_lib.SceneData(root)
+  relit = data_lib.SceneData(root, data_lib.DataConfig(image_set="relit_gt"))
+  m = relit.train.mask[..., None]
+  # Inside the masks: the relit pixels (0.25, 8-bit quantised); outside: the known background.
+  np.testing.assert_allclose(relit.train.rgb * m, np.broadcast_to(0.25 * m, relit.train.rgb.shape), atol=1 / 255)
+  assert not np.allclose(raw.train.rgb, relit.train.rgb)
+  np.testing.assert_array_equal(relit.test.rgb, raw.test.rgb)  # test views: the frames' own images
+  with pytest.raises(InputError, match="no 'relit_xx' image"):
+    data_lib.SceneData(root, data_lib.DataConfig(image_set="relit_xx"))
+  batches = data_lib.RayBatches(relit, 32)
+  with pytest.raises(InputError, match="batch_size"):
+    batches.restore({"seed": 0, "next_step": 3, "batch_size": 64})
+
+
+def test_skips_follow_the_scene_and_are_logged(toy, tmp_path, caplog):
+  import shutil
+  data = data_lib.SceneData(toy)
+  cfg = NerfCastConfig(appearance="shading_embedding", cast_reflections=True, bounded_box=False)
+  with caplog.at_level("WARNING", logger="nerfcast.skips"):
+    out, messages = skips.apply_skips(cfg, data)
+  assert out.cast_reflections is False and out.bounded_box is True
+  assert out.appearance == "shading_embedding"  # the toy frames are lit differently
+  assert len(messages) == 2 and all(m in caplog.text for m in messages)
+  # Disabled: nothing changes.
+  same, none = skips.apply_skips(cfg, data, skips.SkipConfig(enabled=False))
+  assert same == cfg and none == []
+  # All lit alike and marked shiny: embeddings go, cone casting stays.
+  root = tmp_path / "alike"
+  shutil.copytree(toy, root)
+  scene = load_scene(root)
+  for f in scene.frames:
+    f.illumination = "light_00"
+  scene.material_class = "shiny"
+  save_scene(scene)
+  out, messages = skips.apply_skips(cfg, data_lib.SceneData(root))
+  assert out.appearance == "none" and out.cast_reflections is True
+  assert any("illumination" in m for m in messages)
+
+
+def test_diffuse_measurement():
+  rng = np.random.default_rng(0)
+  diffuse = 0.4 + 0.1 * rng.random((2, 8, 8, 3)).astype(np.float32)
+  shiny = diffuse.copy()
+  shiny[:, :2, :2] = 5.0  # highlights, 1/16 of the pixels
+  assert skips.peak_ratio(diffuse, None) < 3.0 < skips.peak_ratio(shiny, None)
+  mask = np.zeros((2, 8, 8), np.float32)
+  mask[:, 4:, 4:] = 1  # the highlights are outside the mask: the object is diffuse
+  assert skips.peak_ratio(shiny, mask) < 3.0
