@@ -1,0 +1,95 @@
+"""End-to-end reconstruction on datagen scenes (slow; the bulk of nerfcast-train's test time).
+
+* A perfect-mirror sphere under one known studio map (datagen "mirror_sphere",
+  32x32, all frames lit alike) is fit by the full model to a stated test PSNR.
+* On the shiny demo scene (its ground-truth relit images, so every view is lit
+  like the reference), cone casting reaches a higher test PSNR than the
+  no-reflection baseline after the same number of steps; both runs' times are
+  printed (equal steps, not equal seconds: the machine is shared, so seconds are
+  noisy).
+Both need the real model (nerfcast.model) and datagen (mitsuba); without them
+they skip, saying which is missing.
+"""
+import dataclasses
+import os
+import time
+
+import numpy as np
+import pytest
+
+import _train_standin
+
+USING_STANDIN = _train_standin.install()
+
+from nerfcast import data as data_lib  # noqa: E402
+from nerfcast import train as train_lib  # noqa: E402
+
+# The stated target of the mirror-sphere fit (test-view PSNR, sRGB, through eval.metrics).
+MIRROR_TARGET_PSNR = 20.0
+MIRROR_STEPS = 300
+SHINY_STEPS = 300
+BATCH = 512
+SIZE = 32
+
+pytestmark = [pytest.mark.slow, pytest.mark.mitsuba]
+
+
+def _need_real_stack():
+  if USING_STANDIN:
+    pytest.skip("nerfcast.model is not in this checkout yet (stand-in model only); fit tests need the real one")
+  datagen = pytest.importorskip("datagen", reason="datagen (mitsuba extra) not installed")
+  if not hasattr(datagen, "builtin_scene"):
+    pytest.skip("datagen.builtin_scene is not in this checkout yet")
+  os.environ.setdefault("DRJIT_LIBLLVM_PATH", "/usr/lib/x86_64-linux-gnu/libLLVM-19.so")
+  return datagen
+
+
+def _small(**changes):
+  from nerfcast.model import NerfCastConfig
+  return NerfCastConfig(num_samples=(16, 16, 8), num_multisamples=1, secondary_num_multisamples=1,
+                        num_secondary_samples=8, **changes)
+
+
+def _fit(scene, model_config, steps, image_set=None):
+  config = train_lib.TrainConfig(max_steps=steps, batch_size=BATCH, num_devices=1, lr_warmup_steps=20,
+                                 lr_init=1e-2, lr_final=1e-3)
+  trainer = train_lib.Trainer(scene, train_config=config, model_config=model_config,
+                              data_config=data_lib.DataConfig(image_set=image_set))
+  start = time.perf_counter()
+  for _ in range(steps):
+    stats = trainer.train_step()
+  loss = float(stats["loss"])
+  seconds = time.perf_counter() - start
+  assert np.isfinite(loss)
+  return trainer.evaluate(), seconds, trainer
+
+
+@pytest.fixture(scope="module")
+def mirror_scene(tmp_path_factory):
+  datagen = _need_real_stack()
+  return datagen.builtin_scene("mirror_sphere", tmp_path_factory.mktemp("mirror") / "scene", size=SIZE).root
+
+
+@pytest.fixture(scope="module")
+def shiny_scene(tmp_path_factory):
+  datagen = _need_real_stack()
+  return datagen.builtin_scene("shiny_demo", tmp_path_factory.mktemp("shiny") / "scene", size=SIZE).root
+
+
+def test_mirror_sphere_reaches_the_stated_psnr(mirror_scene):
+  metrics, seconds, trainer = _fit(mirror_scene, _small(), MIRROR_STEPS)
+  # The scene is lit alike and masked: the skips drop embeddings and bound the box, cone casting stays.
+  assert trainer.model_config.appearance == "none" and trainer.model_config.bounded_box
+  assert trainer.model_config.cast_reflections
+  print(f"mirror sphere {SIZE}x{SIZE}: test PSNR {metrics['psnr']:.2f} dB, SSIM {metrics['ssim']:.3f} "
+        f"after {MIRROR_STEPS} steps in {seconds:.0f} s")
+  assert metrics["psnr"] >= MIRROR_TARGET_PSNR
+
+
+def test_cone_casting_beats_no_reflections_on_a_shiny_scene(shiny_scene):
+  full, t_full, _ = _fit(shiny_scene, _small(appearance="none"), SHINY_STEPS, image_set="relit_gt")
+  base, t_base, _ = _fit(shiny_scene, _small(appearance="none", reflections=False, cast_reflections=False),
+                         SHINY_STEPS, image_set="relit_gt")
+  print(f"shiny demo {SIZE}x{SIZE}, {SHINY_STEPS} steps: cone casting {full['psnr']:.2f} dB in {t_full:.0f} s, "
+        f"no reflections {base['psnr']:.2f} dB in {t_base:.0f} s")
+  assert full["psnr"] > base["psnr"]
