@@ -51,6 +51,12 @@ class DataConfig:
   unbounded_far_factor: float = 10.0
   seed: int = 0
 
+  def __post_init__(self):
+    if self.color_space not in ("srgb", "linear"):
+      raise ValueError(f"DataConfig.color_space must be 'srgb' or 'linear', got {self.color_space!r}")
+    if len(self.background) != 3:
+      raise ValueError(f"DataConfig.background must be an RGB triple, got {self.background!r}")
+
 
 def bounding_sphere(scene: scene_lib.Scene) -> tuple[np.ndarray, float]:
   """Centre [3] and radius of the sphere enclosing the scene's bounds."""

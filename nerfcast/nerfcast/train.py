@@ -97,6 +97,14 @@ class TrainConfig:
   log_every: int = 10
   max_train_seconds: float | None = None  # stop once the training clock passes this
 
+  def __post_init__(self):
+    if self.max_steps < 0 or self.batch_size < 1:
+      raise ValueError(f"TrainConfig needs max_steps >= 0 and batch_size >= 1, got {self.max_steps}, {self.batch_size}")
+    if self.compute_dtype not in ("float32", "bfloat16"):
+      raise ValueError(f"TrainConfig.compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
+    if self.lr_init <= 0 or self.lr_final <= 0:
+      raise ValueError(f"TrainConfig learning rates must be positive, got {self.lr_init}, {self.lr_final}")
+
 
 def parse_gin(config_files=(), bindings=()) -> None:
   """Parses gin files and bindings; raises GinConfigError naming the culprit."""
@@ -110,6 +118,22 @@ def parse_gin(config_files=(), bindings=()) -> None:
   except Exception as e:  # gin raises ValueError, KeyError, SyntaxError, ImportError...
     raise GinConfigError(f"bad gin config ({type(e).__name__}): {e}\n  files: {list(config_files)}\n"
                          f"  bindings: {list(bindings)}") from None
+
+
+def configs_from_gin(image_set: str | None = None) -> dict:
+  """Builds every configurable dataclass from the parsed gin config.
+
+  Values are checked when the dataclasses are built (their __post_init__), so
+  a binding of the right name but a bad value is reported here, as a GinConfigError.
+  """
+  try:
+    configs = {"train": TrainConfig(), "data": data_lib.DataConfig(), "skip": skips_lib.SkipConfig(),
+               "model": _model_lib().NerfCastConfig()}
+  except (ValueError, TypeError) as e:
+    raise GinConfigError(f"bad value in the gin config: {e}") from None
+  if image_set is not None:
+    configs["data"] = dataclasses.replace(configs["data"], image_set=image_set)
+  return configs
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
@@ -360,12 +384,11 @@ def train(scene_dir, run_dir, *, image_set: str | None = None, progress: bool = 
   Returns the final test metrics (empty without test frames).
   """
   run_dir = Path(run_dir)
+  configs = configs_from_gin(image_set)
+  data_config = configs["data"]
   run_dir.mkdir(parents=True, exist_ok=True)
-  data_config = data_lib.DataConfig()
-  if image_set is not None:
-    data_config = dataclasses.replace(data_config, image_set=image_set)
-  trainer = Trainer(scene_dir, run_dir=run_dir, data_config=data_config, train_config=TrainConfig(),
-                    skip_config=skips_lib.SkipConfig())
+  trainer = Trainer(scene_dir, run_dir=run_dir, data_config=data_config, train_config=configs["train"],
+                    model_config=configs["model"], skip_config=configs["skip"])
   config = trainer.config
   atomic_write_text(run_dir / "config.gin", gin.operative_config_str())
   atomic_write_text(run_dir / "config_all.gin", gin.config_str())

@@ -4,17 +4,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-import _train_standin
-
-_train_standin.install()
-
-from eval import imageio  # noqa: E402
-from eval.errors import InputError  # noqa: E402
-from eval.scene import load_scene, save_scene  # noqa: E402
-from eval.toy_scene import write_toy_scene  # noqa: E402
-from nerfcast import data as data_lib  # noqa: E402
-from nerfcast import skips  # noqa: E402
-from nerfcast.model import NerfCastConfig  # noqa: E402
+from eval import imageio
+from eval.errors import InputError
+from eval.scene import load_scene, save_scene
+from eval.toy_scene import write_toy_scene
+from nerfcast import data as data_lib
+from nerfcast import skips
+from nerfcast.model import NerfCastConfig
 
 
 @pytest.fixture(scope="module")

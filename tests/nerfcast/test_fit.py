@@ -17,12 +17,8 @@ import time
 import numpy as np
 import pytest
 
-import _train_standin
-
-USING_STANDIN = _train_standin.install()
-
-from nerfcast import data as data_lib  # noqa: E402
-from nerfcast import train as train_lib  # noqa: E402
+from nerfcast import data as data_lib
+from nerfcast import train as train_lib
 
 # The stated target of the mirror-sphere fit (test-view PSNR, sRGB, through eval.metrics).
 MIRROR_TARGET_PSNR = 20.0
@@ -35,8 +31,6 @@ pytestmark = [pytest.mark.slow, pytest.mark.mitsuba]
 
 
 def _need_real_stack():
-  if USING_STANDIN:
-    pytest.skip("nerfcast.model is not in this checkout yet (stand-in model only); fit tests need the real one")
   datagen = pytest.importorskip("datagen", reason="datagen (mitsuba extra) not installed")
   if not hasattr(datagen, "builtin_scene"):
     pytest.skip("datagen.builtin_scene is not in this checkout yet")

@@ -5,16 +5,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import _train_standin
-
-_train_standin.install()
-
-from eval import imageio  # noqa: E402
-from eval.scene import load_scene  # noqa: E402
-from eval.toy_scene import write_toy_scene  # noqa: E402
-from nerfcast import data as data_lib  # noqa: E402
-from nerfcast import render_cli  # noqa: E402
-from nerfcast import train as train_lib  # noqa: E402
+from eval import imageio
+from eval.scene import load_scene
+from eval.toy_scene import write_toy_scene
+from nerfcast import data as data_lib
+from nerfcast import render_cli
+from nerfcast import train as train_lib
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -24,7 +20,7 @@ def trained(tmp_path_factory):
   base = tmp_path_factory.mktemp("render")
   scene = base / "scene"
   write_toy_scene(scene, num_train=4, num_test=2, size=24)
-  train_lib.parse_gin([str(ROOT / "gin_configs/nerfcast/cpu_small.gin")],
+  train_lib.parse_gin([str(ROOT / "gin_configs/nerfcast/cpu_small.gin"), str(ROOT / "gin_configs/nerfcast/test_tiny.gin")],
                       ["TrainConfig.max_steps = 30", "TrainConfig.batch_size = 256", "TrainConfig.eval_every = 0",
                        "TrainConfig.checkpoint_every = 0", "TrainConfig.eval_lpips = False",
                        "TrainConfig.num_devices = 2"])

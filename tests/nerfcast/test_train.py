@@ -14,17 +14,14 @@ import orbax.checkpoint as ocp
 import pytest
 from flax import nnx
 
-import _train_standin
-
-_train_standin.install()
-
-from eval.toy_scene import write_toy_scene  # noqa: E402
-from nerfcast import data as data_lib  # noqa: E402
-from nerfcast import train as train_lib  # noqa: E402
-from nerfcast.model import NerfCastConfig  # noqa: E402
+from eval.toy_scene import write_toy_scene
+from nerfcast import data as data_lib
+from nerfcast import train as train_lib
+from nerfcast.model import NerfCastConfig
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
+GIN_FILES = [str(ROOT / "gin_configs/nerfcast/cpu_small.gin"), str(ROOT / "gin_configs/nerfcast/test_tiny.gin")]
 
 
 @pytest.fixture(scope="module")
@@ -34,8 +31,11 @@ def toy(tmp_path_factory):
   return root
 
 
-def _small_model_config():
-  return NerfCastConfig()
+def _tiny_model_config():
+  train_lib.parse_gin(GIN_FILES, [])
+  config = NerfCastConfig()
+  train_lib.parse_gin([], [])
+  return config
 
 
 def _params(trainer):
@@ -47,7 +47,7 @@ def test_one_device_and_eight_device_mesh_agree(toy):
   results = {}
   for n in (1, 8):
     cfg = train_lib.TrainConfig(max_steps=4, batch_size=128, num_devices=n, lr_warmup_steps=1)
-    trainer = train_lib.Trainer(toy, train_config=cfg, model_config=_small_model_config(), load_test=False)
+    trainer = train_lib.Trainer(toy, train_config=cfg, model_config=_tiny_model_config(), load_test=False)
     assert trainer.mesh.devices.size == n
     losses = [float(trainer.train_step()["loss"]) for _ in range(4)]
     # The batch really is split: each device holds batch_size / n rays.
@@ -90,6 +90,13 @@ def test_bad_gin_bindings_give_a_clear_error(toy, tmp_path, capsys):
     train_lib.parse_gin([str(tmp_path / "missing.gin")], [])
   with pytest.raises(train_lib.GinConfigError, match="bindings"):
     train_lib.parse_gin([], ["TrainConfig.max_steps = = 3"])
+  # A known name with a bad value is caught when the configs are built, before any training.
+  train_lib.parse_gin([], ["NerfCastConfig.appearance = 'shiny_embedding'"])
+  with pytest.raises(train_lib.GinConfigError, match="shiny_embedding"):
+    train_lib.configs_from_gin()
+  train_lib.parse_gin([], ["TrainConfig.compute_dtype = 'float16'"])
+  with pytest.raises(train_lib.GinConfigError, match="float16"):
+    train_lib.configs_from_gin()
   rc = train_lib.main(["--scene", str(toy), "--out", str(tmp_path / "run"), "--no_progress",
                        "--gin_bindings", "TrainConfig.batch_sise = 8"])
   assert rc == 2
@@ -107,17 +114,14 @@ def test_bad_scene_gives_input_error(tmp_path, capsys):
 
 # ------------------------------------------------------------------- kill -9 and resume
 
-_RUNNER = ("import sys; sys.path.insert(0, {here!r}); import _train_standin; _train_standin.install(); "
-           "from nerfcast.train import main; sys.exit(main(sys.argv[1:]))")
 
 
 def _train_cmd(scene, out, steps):
   bindings = [f"TrainConfig.max_steps = {steps}", "TrainConfig.batch_size = 2048", "TrainConfig.checkpoint_every = 5",
               "TrainConfig.keep_checkpoints = 3", "TrainConfig.eval_every = 0", "TrainConfig.log_every = 1",
               "TrainConfig.eval_lpips = False", "TrainConfig.eval_at_end = False"]
-  return [sys.executable, "-c", _RUNNER.format(here=str(HERE)), "--scene", str(scene), "--out", str(out),
-          "--no_progress", "--gin_configs", str(ROOT / "gin_configs/nerfcast/cpu_small.gin"),
-          "--gin_bindings", *bindings]
+  return [sys.executable, "-m", "nerfcast.train", "--scene", str(scene), "--out", str(out),
+          "--no_progress", "--gin_configs", *GIN_FILES, "--gin_bindings", *bindings]
 
 
 def _env():
@@ -174,7 +178,7 @@ def test_resume_after_kill_9_continues_identically(toy, tmp_path):
 
 
 def test_run_writes_config_metrics_and_plot(toy, tmp_path):
-  train_lib.parse_gin([str(ROOT / "gin_configs/nerfcast/cpu_small.gin")],
+  train_lib.parse_gin(GIN_FILES,
                       ["TrainConfig.max_steps = 6", "TrainConfig.batch_size = 64", "TrainConfig.eval_every = 3",
                        "TrainConfig.checkpoint_every = 3", "TrainConfig.eval_lpips = False", "TrainConfig.num_devices = 1"])
   run = tmp_path / "run"
