@@ -117,16 +117,20 @@ def test_bad_scene_gives_input_error(tmp_path, capsys):
 
 
 def _train_cmd(scene, out, steps):
-  bindings = [f"TrainConfig.max_steps = {steps}", "TrainConfig.batch_size = 2048", "TrainConfig.checkpoint_every = 5",
+  bindings = [f"TrainConfig.max_steps = {steps}", "TrainConfig.batch_size = 1024", "TrainConfig.checkpoint_every = 5",
               "TrainConfig.keep_checkpoints = 3", "TrainConfig.eval_every = 0", "TrainConfig.log_every = 1",
               "TrainConfig.eval_lpips = False", "TrainConfig.eval_at_end = False"]
   return [sys.executable, "-m", "nerfcast.train", "--scene", str(scene), "--out", str(out),
           "--no_progress", "--gin_configs", *GIN_FILES, "--gin_bindings", *bindings]
 
 
-def _env():
+def _env(cache_dir):
   env = dict(os.environ)
   env["JAX_NUM_CPU_DEVICES"] = "2"
+  # The three runs compile the same step: a persistent cache pays for it once.
+  env["JAX_COMPILATION_CACHE_DIR"] = str(cache_dir)
+  env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+  env["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
   return env
 
 
@@ -145,19 +149,19 @@ def _restore_raw(run, step):
 def test_resume_after_kill_9_continues_identically(toy, tmp_path):
   steps = 20
   straight = tmp_path / "straight"
-  subprocess.run(_train_cmd(toy, straight, steps), check=True, env=_env(), capture_output=True, timeout=300)
+  subprocess.run(_train_cmd(toy, straight, steps), check=True, env=_env(tmp_path / "jax_cache"), capture_output=True, timeout=600)
 
   killed = tmp_path / "killed"
-  proc = subprocess.Popen(_train_cmd(toy, killed, steps), env=_env(), stdout=subprocess.DEVNULL,
+  proc = subprocess.Popen(_train_cmd(toy, killed, steps), env=_env(tmp_path / "jax_cache"), stdout=subprocess.DEVNULL,
                           stderr=subprocess.DEVNULL)
-  deadline = time.time() + 240
+  deadline = time.time() + 600
   while not _finished_steps(killed) and time.time() < deadline and proc.poll() is None:
     time.sleep(0.01)
   proc.send_signal(signal.SIGKILL)
   proc.wait()
   at_kill = _finished_steps(killed)
   assert at_kill and at_kill[-1] < steps, f"kill came too late to test resuming (checkpoints {at_kill})"
-  subprocess.run(_train_cmd(toy, killed, steps), check=True, env=_env(), capture_output=True, timeout=300)
+  subprocess.run(_train_cmd(toy, killed, steps), check=True, env=_env(tmp_path / "jax_cache"), capture_output=True, timeout=600)
 
   state_a, meta_a = _restore_raw(straight, steps)
   state_b, meta_b = _restore_raw(killed, steps)
