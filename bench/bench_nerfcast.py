@@ -30,9 +30,12 @@ VARIANT_FILES = {"full": "full.gin", "no_reflections": "no_reflections.gin",
 ROOT = Path(__file__).resolve().parents[1]
 
 
+EXTRA_GIN_FILES: list[str] = []  # --quick adds the tiny test model
+
+
 def _parse_variant(variant: str, extra_bindings=()):
   from nerfcast import train as train_lib
-  train_lib.parse_gin([str(ROOT / "gin_configs/nerfcast/cpu_small.gin"),
+  train_lib.parse_gin([str(ROOT / "gin_configs/nerfcast/cpu_small.gin"), *EXTRA_GIN_FILES,
                        str(ROOT / "gin_configs/nerfcast" / VARIANT_FILES[variant])],
                       ["TrainConfig.num_devices = 1", *extra_bindings])
 
@@ -100,11 +103,13 @@ def psnr_vs_time(scenes: dict, variants, budgets, image_set, extra) -> list[dict
                                   data_config=data_lib.DataConfig(image_set=image_set),
                                   skip_config=train_lib.skips_lib.SkipConfig())
       pending = list(budgets)
-      train_seconds = 0.0
+      train_seconds = first_step = 0.0
       while pending and trainer.step < 10 ** 9:
         t0 = time.perf_counter()
         jax.block_until_ready(trainer.train_step()["loss"])
-        train_seconds += time.perf_counter() - t0
+        dt = time.perf_counter() - t0
+        train_seconds += dt
+        first_step = first_step or dt  # the compiling step
         if train_seconds >= pending[0]:
           budget = pending.pop(0)
           m = trainer.evaluate(lpips=True)
@@ -114,12 +119,23 @@ def psnr_vs_time(scenes: dict, variants, budgets, image_set, extra) -> list[dict
           rows.append(row)
           print(f"{scene_name:9s} {variant:22s} {budget:6.0f}s step {trainer.step:6d} "
                 f"PSNR {m['psnr']:6.2f} SSIM {m['ssim']:.3f} LPIPS {m.get('lpips', float('nan')):.3f}", flush=True)
+      # Steady-state throughput of this very run (compiled by now).
+      steady = config.batch_size * (trainer.step - 1) / max(train_seconds - first_step, 1e-9)
+      t0 = time.perf_counter()
+      trainer.render_test([0])
+      render = trainer.data.test.rays["image_ids"][0].size / (time.perf_counter() - t0)
+      for row in rows:
+        if row["scene"] == scene_name and row["variant"] == variant:
+          row.update(train_rays_s=round(steady), render_rays_s=round(render), compile_s=round(first_step, 1))
+      print(f"{scene_name:9s} {variant:22s} train {steady:8.0f} rays/s (batch {config.batch_size}), render "
+            f"{render:8.0f} rays/s, first step (compile) {first_step:.0f} s", flush=True)
   return rows
 
 
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--quick", action="store_true", help="seconds-long check: 16x16 scenes, 2 s and 4 s budgets")
+  parser.add_argument("--quick", action="store_true",
+                      help="short check: tiny model, 16x16 standard scene, full vs no_reflections, 1 s and 2 s budgets")
   parser.add_argument("--budgets", default="60,120,300", help="training-second marks, comma-separated")
   parser.add_argument("--size", type=int, default=64)
   parser.add_argument("--variants", default="full,no_reflections,appearance_embedding")
@@ -134,9 +150,11 @@ def main(argv=None) -> int:
   budgets = sorted(float(b) for b in args.budgets.split(","))
   size, batch, steps = args.size, args.batch, args.steps
   extra = list(args.gin_bindings)
-  if args.quick:
-    budgets, size, batch, steps = [2.0, 4.0], 16, 256, 3
+  if args.quick:  # checks the script end to end: tiny model, the standard scene, two variants
+    budgets, size, batch, steps = [1.0, 2.0], 16, 256, 3
     extra += ["TrainConfig.batch_size = 256"]
+    EXTRA_GIN_FILES.append(str(ROOT / "gin_configs/nerfcast/test_tiny.gin"))
+    args.scenes, args.variants = "standard", "full,no_reflections"
   variants = args.variants.split(",")
   for v in variants:
     if v not in VARIANT_FILES:

@@ -109,7 +109,7 @@ def write_video(path: Path, frames: np.ndarray, fps: int) -> None:
     writer.close()
 
 
-def _to_display(rgb: np.ndarray, color_space: str) -> np.ndarray:
+def to_display(rgb: np.ndarray, color_space: str) -> np.ndarray:
   """Model colours -> sRGB in [0, 1] for PNG/video."""
   rgb = np.clip(rgb, 0.0, None)
   return np.clip(imageio.linear_to_srgb(rgb) if color_space == "linear" else rgb, 0.0, 1.0)
@@ -131,7 +131,7 @@ def render_run(run_dir, scene_dir, out_dir=None, *, turntable_frames: int = 24, 
   color_space = data.config.color_space
   outputs = render_images(render_chunk, trainer.model_state, data.test.rays, mesh, chunk, progress)
   for i, name in enumerate(tqdm(data.test.names, desc="write", disable=not progress)):
-    imageio.write_png(out / "test_preds" / f"{name}.png", _to_display(outputs["rgb"][i], color_space))
+    imageio.write_png(out / "test_preds" / f"{name}.png", to_display(outputs["rgb"][i], color_space))
     if "depth" in outputs:
       unit = depth_to_unit(outputs["depth"][i], data.test.rays["near"][i], data.test.rays["far"][i])
       imageio.write_png(out / "depth" / f"{name}.png", unit[..., None], bits=16)
@@ -141,7 +141,7 @@ def render_run(run_dir, scene_dir, out_dir=None, *, turntable_frames: int = 24, 
   if turntable_frames > 0:
     rays = data.turntable_rays(turntable_frames)
     frames = render_images(render_chunk, trainer.model_state, rays, mesh, chunk, progress)["rgb"]
-    write_video(out / "turntable.mp4", _to_display(frames, color_space), fps)
+    write_video(out / "turntable.mp4", to_display(frames, color_space), fps)
   info = {"run": str(run_dir), "scene": str(scene_dir), "step": trainer.step,
           "image_set": data.config.image_set, "color_space": color_space,
           "test_frames": list(data.test.names), "turntable_frames": turntable_frames}

@@ -162,11 +162,6 @@ def image_metrics(pred: np.ndarray, gt: np.ndarray, *, lpips: bool) -> dict:
   return out
 
 
-def _display(rgb: np.ndarray, color_space: str) -> np.ndarray:
-  from eval import imageio
-  return np.clip(imageio.linear_to_srgb(np.clip(rgb, 0, None)) if color_space == "linear" else rgb, 0, 1)
-
-
 def fit_to_scene(model_config, data: data_lib.SceneData):
   """Sets the model's box and background from the scene (fields it lacks are left alone).
 
@@ -274,7 +269,7 @@ class Trainer:
     idx = np.arange(len(test.names)) if views is None else np.asarray(views)
     pred = self.render_test(idx)["rgb"]
     space = self.data.config.color_space
-    per_image = image_metrics(_display(pred, space), _display(test.rgb[idx], space), lpips=lpips)
+    per_image = image_metrics(render_cli.to_display(pred, space), render_cli.to_display(test.rgb[idx], space), lpips=lpips)
     return {k: float(np.mean(v)) for k, v in per_image.items()}
 
   # ------------------------------------------------------------------ checkpoints
