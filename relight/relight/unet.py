@@ -301,7 +301,7 @@ class MultiviewUNet(nnx.Module):
       [B, N, h, w, C] float32.
     """
     cfg = self.config
-    b, n, h, w, _ = noisy_latents.shape
+    h, w = noisy_latents.shape[2:4]
     if h % cfg.downsampling or w % cfg.downsampling:
       raise ValueError(f"MultiviewUNet: latent size {h}x{w} not divisible by {cfg.downsampling}")
     model = self
@@ -318,7 +318,7 @@ class MultiviewUNet(nnx.Module):
     x = jnp.concatenate([noisy, cond, raymaps, ref_map], axis=-1)
     x = fold(x).astype(dtype)
 
-    kv_order = kv_lengths = None
+    kv_order = None
     if drop_reference is not None:
       # Reference view last in each scene's key order; cut it off where dropped.
       is_ref = ref_map.reshape(b, n, -1).mean(-1) > 0.5  # [B, N]
