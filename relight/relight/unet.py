@@ -57,6 +57,7 @@ class UNetConfig:
   transformer_depth: int = 1
   attention_impl: str | None = None  # None: chosen by backend
   attention_block: int = 256
+  remat: bool = False             # recompute each block's activations in the backward pass
 
   def __post_init__(self):
     if len(self.channels) != len(self.attention_levels):
@@ -335,11 +336,15 @@ class MultiviewUNet(nnx.Module):
       tokens = x.shape[1] * x.shape[2]
       return jnp.where(drop, (n - 1) * tokens, n * tokens).astype(jnp.int32)
 
+    checkpoint = nnx.remat if cfg.remat else (lambda f: f)
+    run_res = checkpoint(lambda blk, x, temb: blk(x, temb))
+    run_xf = checkpoint(lambda blk, x, ctx, order, lengths: blk(x, ctx, n, order, lengths))
+
     def apply(layer, x):
       block, xf = layer
-      x = block(x, temb) if isinstance(block, ResBlock) else block(x)
+      x = run_res(block, x, temb) if isinstance(block, ResBlock) else block(x)
       if xf is not None:
-        x = xf(x, context, n, kv_order, lengths_at(x))
+        x = run_xf(xf, x, context, kv_order, lengths_at(x))
       return x
 
     x = self.conv_in(x)
@@ -347,9 +352,9 @@ class MultiviewUNet(nnx.Module):
     for layer in self.down:
       x = apply(layer, x)
       skips.append(x)
-    x = self.mid[0](x, temb)
-    x = self.mid[1](x, context, n, kv_order, lengths_at(x))
-    x = self.mid[2](x, temb)
+    x = run_res(self.mid[0], x, temb)
+    x = run_xf(self.mid[1], x, context, kv_order, lengths_at(x))
+    x = run_res(self.mid[2], x, temb)
     for layer in self.up:
       if isinstance(layer[0], ResBlock):
         x = jnp.concatenate([x, skips.pop()], axis=-1)

@@ -98,3 +98,21 @@ def test_bf16_training_gradients_are_finite(unet):
   leaves = jax.tree.leaves(g)
   assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
   assert sum(float(jnp.sum(jnp.abs(x))) for x in leaves) > 0
+
+
+@pytest.mark.slow
+def test_remat_gives_the_same_gradients():
+  import dataclasses
+  cfg = UNetConfig(channels=(32,), attention_levels=(True,), num_res_blocks=1)
+  batch = _batch(np.random.default_rng(4), 2, 3)
+  schedule = sched.NoiseSchedule()
+  grads = []
+  for remat in (False, True):
+    m = host_init(lambda: MultiviewUNet(dataclasses.replace(cfg, remat=remat), rngs=nnx.Rngs(0)),
+                  seed=0)
+    g = nnx.jit(lambda m, b, k: nnx.grad(
+        lambda m: losses.diffusion_loss(m, b, k, schedule, drop_prob=0.5)[0])(m))(
+            m, batch, jax.random.key(1))
+    grads.append(jax.tree.leaves(nnx.state(g)))
+  for a, b in zip(*grads):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6, rtol=1e-5)
