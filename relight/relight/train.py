@@ -1,0 +1,522 @@
+"""The staged, sharded trainer of the relighting model.
+
+Phases, one global step counter across all of them:
+  stage 0      VAE: reconstruction + KL on single images (inputs and targets).
+  (between)    latent scale: 1 / std of VAE latent means, measured on data.
+  stages 1..K  denoiser curriculum from gin: each {frames N, steps, lr, warmup,
+               schedule}; paper: 8 x 200K, 16 x 100K, 32 x 50K, 64 x 50K. Each
+               stage continues from the previous stage's parameters, EMA and
+               optimizer state (only the batch shape changes, so it re-jits).
+
+Every step is one `jax.jit` with in/out NamedShardings from `relight.mesh` and
+the train state donated. The learning rate is an argument (not optimizer
+state) so the optimizer state has one structure over all stages. Per-step
+randomness is fold_in(seed, global step): a resumed run draws what the
+uninterrupted run drew.
+
+Checkpoints (orbax, async) hold params, optimizer state and EMA of both
+models, the step, and a record with the stage index, the data-iterator state
+and the latent scale. SIGTERM writes a checkpoint and exits 0; after kill -9
+the next start resumes from the latest complete checkpoint and continues
+identically. Restoring re-lays arrays out on the current mesh (8 -> 4 devices).
+
+Run outputs (OUT/): config.gin (resolved gin config), loss.csv, loss.png,
+checkpoints/, run.json.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import functools
+import importlib
+import inspect
+import json
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import gin
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+
+from relight import checkpoint as ckpt_lib
+from relight import data as data_lib
+from relight import mesh as mesh_lib
+
+# ----------------------------------------------------------------------------- model seam
+
+_MODEL_LIB = None
+
+
+def set_model_lib(lib) -> None:
+  """Replaces the model functions (tests use a stand-in of the same interface)."""
+  global _MODEL_LIB
+  _MODEL_LIB = lib
+
+
+def model_lib():
+  """The model interface the trainer uses (relight.unet / vae / raymap / diffusion)."""
+  global _MODEL_LIB
+  if _MODEL_LIB is None:
+    unet = importlib.import_module("relight.unet")
+    vae = importlib.import_module("relight.vae")
+    raymap = importlib.import_module("relight.raymap")
+    diffusion = importlib.import_module("relight.diffusion")
+    schedule = importlib.import_module("relight.schedule")
+    _MODEL_LIB = SimpleNamespace(
+        UNetConfig=unet.UNetConfig, MultiviewUNet=unet.MultiviewUNet,
+        VAEConfig=vae.VAEConfig, KLAutoencoder=vae.KLAutoencoder,
+        raymaps=raymap.raymaps, diffusion_loss=diffusion.diffusion_loss,
+        vae_loss=vae.vae_loss, sample=diffusion.sample, NoiseSchedule=schedule.NoiseSchedule)
+  return _MODEL_LIB
+
+
+# ----------------------------------------------------------------------------- config
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+  """One curriculum stage: `frames` views per scene for `steps` steps."""
+  frames: int
+  steps: int
+  lr: float = 1e-4
+  warmup: int = 0
+  schedule: str = "constant"  # or "cosine" (to 10% of lr at the stage's end)
+
+  def learning_rate(self, step_in_stage: int) -> float:
+    warm = min(1.0, (step_in_stage + 1) / self.warmup) if self.warmup else 1.0
+    if self.schedule == "constant":
+      return self.lr * warm
+    if self.schedule == "cosine":
+      frac = min(1.0, step_in_stage / max(1, self.steps))
+      return self.lr * warm * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
+    raise ValueError(f"unknown lr schedule {self.schedule!r} (constant, cosine)")
+
+
+def as_stage(s) -> Stage:
+  return s if isinstance(s, Stage) else Stage(**dict(s))
+
+
+PAPER_STAGES = (Stage(8, 200_000, 1e-4, 1000), Stage(16, 100_000, 1e-4), Stage(32, 50_000, 1e-4),
+                Stage(64, 50_000, 1e-4))
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+  """Stage k covers global steps [starts[k], starts[k] + stages[k].steps); stage 0 is the VAE."""
+  stages: tuple
+
+  @property
+  def starts(self) -> list[int]:
+    return list(np.cumsum([0] + [s.steps for s in self.stages[:-1]]))
+
+  @property
+  def total_steps(self) -> int:
+    return int(sum(s.steps for s in self.stages))
+
+  def stage_at(self, step: int) -> int:
+    for k, (start, s) in enumerate(zip(self.starts, self.stages)):
+      if step < start + s.steps:
+        return k
+    return len(self.stages) - 1
+
+
+def step_rng(seed: int, step: int):
+  return jax.random.fold_in(jax.random.key(seed), step)
+
+
+def optimizer(clip_norm: float, b1: float = 0.9, b2: float = 0.999, eps: float = 1e-8):
+  """Clipping + Adam direction; the learning rate is applied by the step."""
+  parts = [optax.clip_by_global_norm(clip_norm)] if clip_norm else []
+  return optax.chain(*parts, optax.scale_by_adam(b1=b1, b2=b2, eps=eps))
+
+
+# ----------------------------------------------------------------------------- models
+
+
+def build_models(unet_config, vae_config, seed: int):
+  """(unet, vae) NNX modules; parameters do not depend on N."""
+  lib = model_lib()
+  unet = lib.MultiviewUNet(unet_config, rngs=nnx.Rngs(seed))
+  vae = lib.KLAutoencoder(vae_config, rngs=nnx.Rngs(seed + 1))
+  return unet, vae
+
+
+def split_params(model):
+  """(graphdef, pure-dict params, rest) of an NNX module."""
+  graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+  return graphdef, nnx.to_pure_dict(params), rest
+
+
+def init_part(params, tx):
+  """Train state of one model: params, optimizer state, EMA."""
+  return {"params": params, "opt": tx.init(params), "ema": jax.tree.map(jnp.copy, params)}
+
+
+def ema_update(ema, params, decay, step):
+  """EMA with the usual warm-up: decay_t = min(decay, (1 + t) / (10 + t))."""
+  d = jnp.minimum(decay, (1.0 + step) / (10.0 + step))
+  return jax.tree.map(lambda e, p: d * e + (1.0 - d) * p.astype(e.dtype), ema, params)
+
+
+def apply_update(part, grads, tx, lr, ema_decay, step):
+  updates, opt = tx.update(grads, part["opt"], part["params"])
+  params = jax.tree.map(lambda p, u: p - lr * u.astype(p.dtype), part["params"], updates)
+  return {"params": params, "opt": opt, "ema": ema_update(part["ema"], params, ema_decay, step)}
+
+
+# ----------------------------------------------------------------------------- step functions
+
+
+@dataclasses.dataclass(frozen=True)
+class StepFns:
+  """Pure step functions of a run (closed over graphdefs and hyperparameters)."""
+  unet_graph: object
+  unet_rest: object
+  vae_graph: object
+  vae_rest: object
+  vae_tx: object
+  unet_tx: object
+  schedule: object
+  ema_decay: float
+  kl_weight: float
+  drop_prob: float
+  compute_dtype: object
+
+  def vae_step(self, state, batch, rng, lr):
+    """One VAE update on the batch's inputs and targets as single images."""
+    images = jnp.concatenate([batch["inputs"], batch["targets"]], axis=1)
+    images = images.reshape((-1,) + images.shape[2:])
+    lib = model_lib()
+
+    def loss_fn(params):
+      vae = nnx.merge(self.vae_graph, params, self.vae_rest)
+      return lib.vae_loss(vae, images, rng, kl_weight=self.kl_weight)
+
+    (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["vae"]["params"])
+    new = dict(state, vae=apply_update(state["vae"], grads, self.vae_tx, lr, self.ema_decay, state["step"]),
+               step=state["step"] + 1)
+    return new, dict(stats, loss=loss, grad_norm=optax.tree.norm(grads))
+
+  def encode(self, vae_params, batch, latent_scale):
+    """Raw batch -> the denoiser's batch: latents [B, N, h, w, C], raymaps, reference map."""
+    vae = nnx.merge(self.vae_graph, vae_params, self.vae_rest)
+    lib = model_lib()
+    b, n = batch["inputs"].shape[:2]
+    image_hw = batch["inputs"].shape[2:4]
+
+    def latents(images):
+      mean, _ = vae.encode(images.reshape((-1,) + images.shape[2:]))
+      return jax.lax.stop_gradient(mean * latent_scale).reshape((b, n) + mean.shape[1:])
+
+    cond, target = latents(batch["inputs"]), latents(batch["targets"])
+    latent_hw = cond.shape[2:4]
+    rays = jax.vmap(lambda c2w, k: lib.raymaps(c2w, k, latent_hw, image_hw, 0))(
+        batch["camera_to_world"], batch["intrinsics"])
+    ref = jnp.zeros((b, n) + latent_hw + (1,), cond.dtype).at[:, 0].set(1.0)
+    return {"latents": target, "cond_latents": cond, "raymaps": rays.astype(cond.dtype),
+            "reference_map": ref}
+
+  def unet_update(self, unet_part, latent_batch, rng, lr, step):
+    lib = model_lib()
+    kwargs = {}
+    if "compute_dtype" in inspect.signature(lib.diffusion_loss).parameters:
+      kwargs["compute_dtype"] = self.compute_dtype
+
+    def loss_fn(params):
+      unet = nnx.merge(self.unet_graph, params, self.unet_rest)
+      return lib.diffusion_loss(unet, latent_batch, rng, self.schedule, drop_prob=self.drop_prob, **kwargs)
+
+    (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(unet_part["params"])
+    part = apply_update(unet_part, grads, self.unet_tx, lr, self.ema_decay, step)
+    return part, dict(stats, loss=loss, grad_norm=optax.tree.norm(grads))
+
+  def denoiser_step(self, state, batch, rng, lr, latent_scale):
+    latent_batch = self.encode(state["vae"]["ema"], batch, latent_scale)
+    part, metrics = self.unet_update(state["unet"], latent_batch, rng, lr, state["step"])
+    return dict(state, unet=part, step=state["step"] + 1), metrics
+
+
+def jit_step(fn, mesh, state_shardings, batch_example, num_scalars: int):
+  """jit with in/out NamedShardings and the train state (arg 0) donated."""
+  rep = mesh_lib.replicated(mesh)
+  in_shardings = (state_shardings, mesh_lib.batch_shardings(mesh, batch_example)) + (rep,) * num_scalars
+  return jax.jit(fn, in_shardings=in_shardings, out_shardings=(state_shardings, rep), donate_argnums=(0,))
+
+
+def measure_latent_scale(fns: StepFns, vae_params, batches) -> float:
+  """1 / std of VAE latent means over `batches` (so latents have unit variance)."""
+  encode = jax.jit(lambda p, b: fns.encode(p, b, 1.0)["latents"])
+  values = [np.asarray(jax.device_get(encode(vae_params, b))).ravel() for b in batches]
+  std = float(np.std(np.concatenate(values)))
+  if not np.isfinite(std) or std <= 0:
+    raise FloatingPointError(f"latent scale measurement failed: latent std = {std}")
+  return 1.0 / std
+
+
+# ----------------------------------------------------------------------------- run
+
+
+class _StopFlag:
+  """Set by SIGTERM; the loop checks it between steps."""
+
+  def __init__(self):
+    self.requested = False
+    self._previous = None
+
+  def install(self):
+    self._previous = signal.signal(signal.SIGTERM, self._handle)
+
+  def _handle(self, signum, frame):
+    self.requested = True
+
+  def uninstall(self):
+    if self._previous is not None:
+      signal.signal(signal.SIGTERM, self._previous)
+
+  def agreed(self) -> bool:
+    """True on every host if any host was asked to stop."""
+    if jax.process_count() == 1:
+      return self.requested
+    from jax.experimental import multihost_utils
+    flags = multihost_utils.process_allgather(np.array([self.requested], np.int32))
+    return bool(np.any(flags))
+
+
+class LossLog:
+  """loss.csv (one row per step, flushed) written by process 0; truncated on resume."""
+
+  FIELDS = ("step", "stage", "frames", "loss", "grad_norm", "lr", "seconds")
+
+  def __init__(self, path: Path, resume_step: int):
+    self.path = path
+    self.enabled = jax.process_index() == 0
+    if not self.enabled:
+      return
+    rows = []
+    if path.exists() and resume_step > 0:
+      with path.open() as f:
+        rows = [r for r in csv.DictReader(f) if int(r["step"]) < resume_step]
+    self.file = path.open("w", newline="")
+    self.writer = csv.DictWriter(self.file, self.FIELDS)
+    self.writer.writeheader()
+    self.writer.writerows(rows)
+    self.file.flush()
+
+  def write(self, **row):
+    if self.enabled:
+      self.writer.writerow(row)
+      self.file.flush()
+
+  def close(self):
+    if self.enabled:
+      self.file.close()
+
+
+def plot_loss(csv_path: Path, png_path: Path) -> None:
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  with csv_path.open() as f:
+    rows = list(csv.DictReader(f))
+  if not rows:
+    return
+  fig, ax = plt.subplots(figsize=(7, 4))
+  stages = sorted({int(r["stage"]) for r in rows})
+  for k in stages:
+    rs = [r for r in rows if int(r["stage"]) == k]
+    label = "VAE" if k == 0 else f"denoiser N={rs[0]['frames']}"
+    ax.plot([int(r["step"]) for r in rs], [float(r["loss"]) for r in rs], label=label)
+  ax.set_xlabel("step")
+  ax.set_ylabel("loss")
+  ax.set_yscale("log")
+  ax.legend()
+  fig.tight_layout()
+  fig.savefig(png_path, dpi=100)
+  plt.close(fig)
+
+
+@gin.configurable(denylist=["out"])
+def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, batch_size: int = 8,
+          image_size: int = 32, seed: int = 0, ema_decay: float = 0.999, clip_norm: float = 1.0,
+          kl_weight: float = 1e-6, drop_prob: float = 0.1, compute_dtype: str = "float32",
+          num_devices: int | None = None, fsdp: int = 1, checkpoint_every: int = 100,
+          max_to_keep: int = 2, async_checkpoints: bool = True, unet_config=None,
+          vae_config=None, latent_scale_batches: int = 2, progress: bool = True,
+          stop_at_step: int | None = None) -> dict:
+  """Trains (or resumes) a run in `out`; returns {"step", "stage", "loss", ...}.
+
+  dataset: a dataset folder (manifest.json), a scene folder, or a list of them.
+  stages: denoiser stages, [Stage | {"frames", "steps", "lr", "warmup", "schedule"}].
+  vae_stage: the VAE stage, {"steps", "lr", "frames"} (frames: views per scene
+    in its batches); None or steps 0 trains no VAE (its random init is used).
+  batch_size: scenes per global batch (divisible by the mesh's batch parallelism).
+  stop_at_step: stop (with a checkpoint) after this global step; for tests/benches.
+  """
+  lib = model_lib()
+  out = Path(out)
+  out.mkdir(parents=True, exist_ok=True)
+  unet_config = unet_config or lib.UNetConfig()
+  vae_config = vae_config or lib.VAEConfig()
+  vae_stage = as_stage(dict({"frames": 1, "steps": 0, "lr": 1e-4}, **(vae_stage or {})))
+  plan = Plan((vae_stage,) + tuple(as_stage(s) for s in stages))
+  dtype = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}[compute_dtype]
+
+  mesh = mesh_lib.make_mesh(num_devices, fsdp)
+  if batch_size % mesh_lib.batch_parallelism(mesh):
+    raise ValueError(f"batch_size {batch_size} must be divisible by the mesh's batch parallelism "
+                     f"{mesh_lib.batch_parallelism(mesh)} ({dict(mesh.shape)})")
+  if jax.process_index() == 0:
+    (out / "config.gin").write_text(gin.config_str())
+
+  paths = dataset if isinstance(dataset, (list, tuple)) else [dataset]
+  scene_paths = [p for d in paths for p in data_lib.dataset_scene_paths(d)]
+  iterator = data_lib.SceneBatchIterator(
+      scene_paths, global_batch=batch_size, frames=plan.stages[0].frames, image_size=image_size,
+      seed=seed, process_index=jax.process_index(), process_count=jax.process_count())
+
+  # Models and state: built concretely (tiny) then laid out on the mesh.
+  unet, vae = build_models(unet_config, vae_config, seed)
+  unet_graph, unet_params, unet_rest = split_params(unet)
+  vae_graph, vae_params, vae_rest = split_params(vae)
+  vae_tx, unet_tx = optimizer(clip_norm), optimizer(clip_norm)
+  state = {"vae": init_part(vae_params, vae_tx), "unet": init_part(unet_params, unet_tx),
+           "step": jnp.zeros((), jnp.int32)}
+  shardings = mesh_lib.state_shardings(mesh, state)
+  fns = StepFns(unet_graph, unet_rest, vae_graph, vae_rest, vae_tx, unet_tx,
+                lib.NoiseSchedule(), ema_decay, kl_weight, drop_prob, dtype)
+
+  checkpointer = ckpt_lib.Checkpointer(out / "checkpoints", save_every=checkpoint_every,
+                                       max_to_keep=max_to_keep, use_async=async_checkpoints)
+  record = {"stage": 0, "latent_scale": None, "data": iterator.state()}
+  start = checkpointer.latest_step()
+  if start is not None:
+    state, record = checkpointer.restore(start, ckpt_lib.abstract_like(state, shardings))
+    iterator.restore(record["data"])
+    _log(f"resumed from step {start} (stage {record['stage']}) on a mesh of {dict(mesh.shape)}")
+  else:
+    state = jax.device_put(state, shardings)
+    start = 0
+  latent_scale = record.get("latent_scale")
+
+  stop = _StopFlag()
+  stop.install()
+  log = LossLog(out / "loss.csv", start)
+  step, loss, stopped = start, float("nan"), None
+  end = plan.total_steps if stop_at_step is None else min(plan.total_steps, stop_at_step)
+  try:
+    for k, (stage_start, stage) in enumerate(zip(plan.starts, plan.stages)):
+      stage_end = min(stage_start + stage.steps, end)
+      if step >= stage_end:
+        continue
+      iterator.set_frames(stage.frames)
+      if k >= 1 and latent_scale is None:
+        latent_scale = _measure_scale(fns, state, iterator, mesh, batch_size, latent_scale_batches)
+        _log(f"latent scale measured on data: {latent_scale:.4f}")
+      batch = mesh_lib.global_batch(mesh, iterator.next_local(), batch_size)
+      if k == 0:
+        fn = jit_step(fns.vae_step, mesh, shardings, batch, 2)
+        extra = ()
+      else:
+        fn = jit_step(fns.denoiser_step, mesh, shardings, batch, 3)
+        extra = (jnp.float32(latent_scale),)
+      bar = _progress(progress, stage_start, stage_end, step, k, stage)
+      while True:
+        t0 = time.perf_counter()
+        lr = stage.learning_rate(step - stage_start)
+        state, metrics = fn(state, batch, step_rng(seed, step), jnp.float32(lr), *extra)
+        loss = float(metrics["loss"])
+        if not np.isfinite(loss):
+          raise FloatingPointError(f"non-finite loss {loss} at step {step} (stage {k})")
+        step += 1
+        log.write(step=step, stage=k, frames=stage.frames, loss=f"{loss:.6g}",
+                  grad_norm=f"{float(metrics['grad_norm']):.6g}", lr=f"{lr:.6g}",
+                  seconds=f"{time.perf_counter() - t0:.4f}")
+        if bar is not None:
+          bar.update(1)
+          bar.set_postfix(loss=f"{loss:.4f}")
+        record = {"stage": k, "latent_scale": latent_scale, "data": iterator.state(),
+                  "frames": stage.frames, "unet_config": _config_dict(unet_config),
+                  "vae_config": _config_dict(vae_config), "image_size": image_size}
+        if stop.agreed():
+          checkpointer.save(step, state, record, force=True)
+          checkpointer.wait()
+          stopped = "SIGTERM"
+          _log(f"SIGTERM: wrote checkpoint at step {step}; exiting")
+          break
+        checkpointer.save(step, state, record, force=step == stage_end)
+        if step >= stage_end:
+          break
+        batch = mesh_lib.global_batch(mesh, iterator.next_local(), batch_size)
+      if bar is not None:
+        bar.close()
+      if stopped:
+        break
+  finally:
+    stop.uninstall()
+    log.close()
+    checkpointer.close()
+  if jax.process_index() == 0:
+    (out / "config_operative.gin").write_text(gin.operative_config_str())
+    plot_loss(out / "loss.csv", out / "loss.png")
+    summary = {"step": step, "stage": record["stage"], "loss": loss, "stopped": stopped,
+               "mesh": dict(mesh.shape), "latent_scale": latent_scale}
+    (out / "run.json").write_text(json.dumps(summary, indent=1))
+  return {"step": step, "stage": record["stage"], "loss": loss, "stopped": stopped,
+          "state": state, "latent_scale": latent_scale, "mesh": mesh}
+
+
+def _measure_scale(fns, state, iterator, mesh, batch_size, num_batches):
+  """Latent scale from a side iterator (seed + 1) so the training stream is untouched."""
+  side = data_lib.SceneBatchIterator(
+      iterator.scene_paths, global_batch=batch_size, frames=iterator.frames,
+      image_size=iterator.image_size, seed=iterator.seed + 1, process_index=iterator.process_index,
+      process_count=jax.process_count())
+  batches = [mesh_lib.global_batch(mesh, side.next_local(), batch_size) for _ in range(num_batches)]
+  return measure_latent_scale(fns, state["vae"]["ema"], batches)
+
+
+def _config_dict(config):
+  return dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
+
+
+def _progress(enabled, stage_start, stage_end, step, k, stage):
+  if not enabled or jax.process_index() != 0:
+    return None
+  from tqdm import tqdm
+  name = "VAE" if k == 0 else f"stage {k} (N={stage.frames})"
+  return tqdm(total=stage_end - stage_start, initial=step - stage_start, desc=name, dynamic_ncols=True)
+
+
+def _log(message: str) -> None:
+  if jax.process_index() == 0:
+    print(f"[relight.train] {message}", file=sys.stderr, flush=True)
+
+
+def main(argv=None):
+  parser = argparse.ArgumentParser(description="Train the multiview relighting model (staged, sharded).")
+  parser.add_argument("--gin_configs", nargs="+", default=[], help="gin files (e.g. gin_configs/relight/tiny_cpu.gin)")
+  parser.add_argument("--gin_bindings", nargs="*", default=[], help="extra gin bindings")
+  parser.add_argument("--out", required=True, help="run folder (resumes if it holds checkpoints)")
+  parser.add_argument("--coordinator", default=None, help="host:port of jax.distributed (multi-host)")
+  parser.add_argument("--num_processes", type=int, default=1)
+  parser.add_argument("--process_id", type=int, default=0)
+  args = parser.parse_args(argv)
+  if args.coordinator:
+    jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+  gin.parse_config_files_and_bindings(args.gin_configs, args.gin_bindings)
+  result = train(args.out)
+  _log(f"done: step {result['step']} stage {result['stage']} loss {result['loss']:.5f}"
+       + (f" (stopped by {result['stopped']})" if result["stopped"] else ""))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

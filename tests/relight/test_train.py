@@ -1,0 +1,142 @@
+"""The trainer: sharded equals unsharded, restore on another mesh, stage
+transitions continue params and optimizer state, bf16 option."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import train_standin
+from relight import data as data_lib
+from relight import mesh as mesh_lib
+from relight import train
+
+train_standin.install()
+RUN = train_standin.TINY_RUN
+TOTAL = 2 + 3 + 3
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+  return train_standin.write_toy_dataset(tmp_path_factory.mktemp("ds"), num_scenes=3, num_train=5, size=16)
+
+
+@pytest.fixture(scope="module")
+def one_device_run(dataset, tmp_path_factory):
+  out = tmp_path_factory.mktemp("run1")
+  result = train.train(out, dataset=dataset, num_devices=1, **RUN)
+  return out, result
+
+
+def tree_close(a, b, rtol=2e-5, atol=2e-6):
+  la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+  assert len(la) == len(lb)
+  for x, y in zip(la, lb):
+    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
+
+
+def test_eight_devices_match_one(dataset, one_device_run, tmp_path):
+  out1, r1 = one_device_run
+  out8 = tmp_path / "run8"
+  r8 = train.train(out8, dataset=dataset, num_devices=8, **RUN)
+  assert r1["step"] == r8["step"] == TOTAL
+  assert r8["mesh"].devices.size == 8
+  l1, l8 = train_standin.read_losses(out1), train_standin.read_losses(out8)
+  assert [s for s, _ in l1] == list(range(1, TOTAL + 1))
+  np.testing.assert_allclose([v for _, v in l8], [v for _, v in l1], rtol=2e-5)
+  tree_close(jax.device_get(r8["state"]), jax.device_get(r1["state"]))
+  # The run really trained: the denoiser's parameters moved.
+  p0 = train.split_params(train.build_models(train_standin.UNetConfig(), train_standin.VAEConfig(), RUN["seed"])[0])[1]
+  assert max(np.abs(np.asarray(a) - np.asarray(b)).max()
+             for a, b in zip(jax.tree.leaves(p0), jax.tree.leaves(r1["state"]["unet"]["params"]))) > 1e-4
+
+
+def test_fsdp_matches_one_device(dataset, one_device_run, tmp_path):
+  # Parameters sharded over 'fsdp' (4-way) x 'data' (2-way): same numbers.
+  _, r1 = one_device_run
+  import relight.mesh as m
+  old = m.MIN_FSDP_SIZE
+  m.MIN_FSDP_SIZE = 16  # shard even the stand-in's small kernels
+  try:
+    r = train.train(tmp_path / "fsdp", dataset=dataset, num_devices=8, fsdp=4, **RUN)
+  finally:
+    m.MIN_FSDP_SIZE = old
+  kernel = r["state"]["unet"]["params"]["inp"]["kernel"]
+  assert "fsdp" in tuple(kernel.sharding.spec)
+  assert kernel.addressable_shards[0].data.size == kernel.size // 4
+  tree_close(jax.device_get(r["state"]), jax.device_get(r1["state"]))
+
+
+def test_restore_onto_a_smaller_mesh(dataset, one_device_run, tmp_path):
+  # 8 devices up to step 5 (mid stage 1), then resume on 4 devices to the end.
+  _, r1 = one_device_run
+  out = tmp_path / "remesh"
+  first = train.train(out, dataset=dataset, num_devices=8, stop_at_step=5, **RUN)
+  assert first["step"] == 5
+  second = train.train(out, dataset=dataset, num_devices=4, **RUN)
+  assert second["step"] == TOTAL
+  leaf = second["state"]["unet"]["ema"]["out"]["kernel"]
+  assert len(leaf.sharding.device_set) == 4
+  tree_close(jax.device_get(second["state"]), jax.device_get(r1["state"]))
+
+
+def numpy_adam(params, grads, mu, nu, count, lr, clip, b1=0.9, b2=0.999, eps=1e-8):
+  """One clip + Adam step in numpy (the reference for the trainer's update)."""
+  leaves = [np.asarray(g, np.float64) for g in grads]
+  norm = np.sqrt(sum((g ** 2).sum() for g in leaves))
+  scale = min(1.0, clip / norm)
+  out = []
+  for p, g, m, v in zip(params, leaves, mu, nu):
+    g = g * scale
+    m = b1 * m + (1 - b1) * g
+    v = b2 * v + (1 - b2) * g * g
+    mhat, vhat = m / (1 - b1 ** (count + 1)), v / (1 - b2 ** (count + 1))
+    out.append(p - lr * mhat / (np.sqrt(vhat) + eps))
+  return out
+
+
+def test_stage_transition_continues_params_and_optimizer(dataset, tmp_path):
+  # Stop at the end of denoiser stage 1 (step 5), then take the first stage-2 step.
+  out = tmp_path / "stages"
+  train.train(out, dataset=dataset, num_devices=1, stop_at_step=5, **RUN)
+  before, record = train_standin.final_params(out, 5)
+  assert record["stage"] == 1 and record["frames"] == 2
+  after = train.train(out, dataset=dataset, num_devices=1, stop_at_step=6, **RUN)
+  after = jax.device_get(after["state"])
+  adam = before["unet"]["opt"][1]  # (clip state, adam state)
+  assert int(adam["count"]) == 3  # three denoiser steps so far
+  assert int(np.asarray(after["unet"]["opt"][1].count)) == 4  # continued, not reset
+
+  # The reference: gradients of stage 2's first batch at the stage-1 params.
+  lib = train.model_lib()
+  unet, vae = train.build_models(train_standin.UNetConfig(), train_standin.VAEConfig(), RUN["seed"])
+  ugraph, _, urest = train.split_params(unet)
+  vgraph, _, vrest = train.split_params(vae)
+  it = data_lib.SceneBatchIterator(data_lib.dataset_scene_paths(dataset), global_batch=8, frames=4,
+                                   image_size=16, seed=RUN["seed"])
+  it.restore(record["data"])
+  batch = jax.tree.map(jnp.asarray, it.next_local())
+  assert batch["inputs"].shape[1] == 4  # stage 2's N
+  fns = train.StepFns(ugraph, urest, vgraph, vrest, None, None, lib.NoiseSchedule(), 0.9, 0, 0.0, jnp.float32)
+  latent_batch = fns.encode(before["vae"]["ema"], batch, record["latent_scale"])
+  grads = jax.grad(lambda p: lib.diffusion_loss(nnx_merge(ugraph, p, urest), latent_batch,
+                                                train.step_rng(RUN["seed"], 5), lib.NoiseSchedule(),
+                                                drop_prob=RUN.get("drop_prob", 0.1))[0])(before["unet"]["params"])
+  treedef = jax.tree.structure(before["unet"]["params"])
+  want = numpy_adam(jax.tree.leaves(before["unet"]["params"]), jax.tree.leaves(grads),
+                    jax.tree.leaves(adam["mu"]), jax.tree.leaves(adam["nu"]), 3,
+                    RUN["stages"][1]["lr"], 1.0)
+  tree_close(after["unet"]["params"], jax.tree.unflatten(treedef, want), rtol=1e-4, atol=1e-6)
+  # The VAE is frozen in denoiser stages.
+  tree_close(after["vae"], before["vae"], rtol=0, atol=0)
+
+
+def nnx_merge(graph, params, rest):
+  from flax import nnx
+  return nnx.merge(graph, params, rest)
+
+
+def test_bf16_compute_trains_finite(dataset, tmp_path):
+  r = train.train(tmp_path / "bf16", dataset=dataset, num_devices=2, compute_dtype="bfloat16", **RUN)
+  assert np.isfinite(r["loss"])
+  assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(jax.device_get(r["state"])))
+  assert r["state"]["unet"]["params"]["inp"]["kernel"].dtype == jnp.float32  # master weights f32
