@@ -303,7 +303,7 @@ class LossLog:
     rows = []
     if path.exists() and resume_step > 0:
       with path.open() as f:
-        rows = [r for r in csv.DictReader(f) if int(r["step"]) < resume_step]
+        rows = [r for r in csv.DictReader(f) if int(r["step"]) <= resume_step]
     self.file = path.open("w", newline="")
     self.writer = csv.DictWriter(self.file, self.FIELDS)
     self.writer.writeheader()

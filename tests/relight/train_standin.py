@@ -128,14 +128,28 @@ LIB = types.SimpleNamespace(
 
 
 def install():
+  """Uses the stand-in in the trainer; shares compiled programs across the session's runs."""
+  import os
+  import tempfile
+  if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="relight-train-jit-")
+  os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+  jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
   from relight import train
   train.set_model_lib(LIB)
 
 
 def run_cli(argv=None):
   """`python tests/relight/train_standin.py --out ... --gin_bindings ...`: the train CLI on the stand-in."""
+  import os
+  import time
   install()
-  from relight import train
+  from relight import data, train
+  delay = float(os.environ.get("RELIGHT_TEST_BATCH_DELAY", "0"))
+  if delay:  # slows steps so a test can signal the run mid-stage
+    next_local = data.SceneBatchIterator.next_local
+    data.SceneBatchIterator.next_local = lambda self: (time.sleep(delay), next_local(self))[1]
   return train.main(argv)
 
 

@@ -1,0 +1,91 @@
+"""Checkpoints of a real run: kill -9 then resume continues identically;
+SIGTERM writes a checkpoint (with the data-iterator state) and exits."""
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import train_standin
+from relight import train
+
+train_standin.install()
+RUNNER = str(Path(train_standin.__file__))
+LONG = dict(stages=[{"frames": 2, "steps": 10, "lr": 3e-3}, {"frames": 4, "steps": 4, "lr": 3e-3}],
+            num_devices=2)
+TOTAL = 2 + 10 + 4
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+  return train_standin.write_toy_dataset(tmp_path_factory.mktemp("ds"), num_scenes=3, num_train=5, size=16)
+
+
+def launch(out, dataset, delay="0"):
+  cmd = [sys.executable, RUNNER, "--out", str(out), "--gin_bindings",
+         *train_standin.gin_bindings(dataset, **LONG)]
+  env = dict(os.environ, RELIGHT_TEST_BATCH_DELAY=delay)
+  return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def wait_for_rows(proc, out, rows, timeout=240):
+  deadline = time.time() + timeout
+  while time.time() < deadline:
+    csv = Path(out) / "loss.csv"
+    if csv.exists() and len(csv.read_text().splitlines()) - 1 >= rows:
+      return
+    if proc.poll() is not None:
+      raise AssertionError(f"run ended early (rc {proc.returncode}): {proc.stderr.read()[-2000:]}")
+    time.sleep(0.02)
+  proc.kill()
+  raise AssertionError("run made no progress")
+
+
+def test_resume_after_kill9_continues_identically(dataset, tmp_path):
+  reference = tmp_path / "uninterrupted"
+  ref = train.train(reference, dataset=dataset, **dict(train_standin.TINY_RUN, **LONG))
+  assert ref["step"] == TOTAL
+
+  out = tmp_path / "killed"
+  proc = launch(out, dataset, delay="0.15")
+  wait_for_rows(proc, out, 7)
+  proc.send_signal(signal.SIGKILL)
+  proc.wait()
+  assert proc.returncode == -signal.SIGKILL
+  assert not (out / "run.json").exists()  # really interrupted
+  killed_at = len((out / "loss.csv").read_text().splitlines()) - 1
+  assert 7 <= killed_at < TOTAL
+
+  proc = launch(out, dataset)
+  _, err = proc.communicate(timeout=300)
+  assert proc.returncode == 0, err[-3000:]
+  resumed_from = int(re.search(r"resumed from step (\d+)", err).group(1))
+  assert 2 <= resumed_from <= killed_at
+  np.testing.assert_allclose(train_standin.read_losses(out), train_standin.read_losses(reference), rtol=1e-6)
+  got, record = train_standin.final_params(out)
+  assert record["stage"] == 2
+  want = jax.device_get(ref["state"])
+  for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+    np.testing.assert_allclose(a, np.asarray(b), rtol=1e-6, atol=1e-7)
+
+
+def test_sigterm_writes_a_checkpoint_and_exits(dataset, tmp_path):
+  out = tmp_path / "term"
+  proc = launch(out, dataset, delay="0.15")
+  wait_for_rows(proc, out, 5)
+  proc.send_signal(signal.SIGTERM)
+  _, err = proc.communicate(timeout=120)
+  assert proc.returncode == 0, err[-3000:]
+  step = int(re.search(r"SIGTERM: wrote checkpoint at step (\d+)", err).group(1))
+  assert 5 <= step < TOTAL
+  state, record = train_standin.final_params(out)
+  assert int(state["step"]) == step
+  # One batch of 8 per step over 3 scenes: the iterator is at sample 8 * step.
+  assert (record["data"]["epoch"], record["data"]["position"]) == divmod(8 * step, 3)
+  assert record["stage"] == (0 if step <= 2 else 1)
