@@ -252,10 +252,17 @@ def jit_step(fn, mesh, state_shardings, batch_example, num_scalars: int):
 
 
 def measure_latent_scale(fns: StepFns, vae_params, batches) -> float:
-  """1 / std of VAE latent means over `batches` (so latents have unit variance)."""
-  encode = jax.jit(lambda p, b: fns.encode(p, b, 1.0)["latents"])
-  values = [np.asarray(jax.device_get(encode(vae_params, b))).ravel() for b in batches]
-  std = float(np.std(np.concatenate(values)))
+  """1 / std of VAE latent means over `batches` (so latents have unit variance).
+
+  The moments are reduced inside jit (replicated scalars), so this works when
+  the batch spans several hosts.
+  """
+  def moments(p, b):
+    z = fns.encode(p, b, 1.0)["latents"].astype(jnp.float32)
+    return jnp.stack([jnp.mean(z), jnp.mean(z * z)])
+
+  m = np.mean([np.asarray(jax.jit(moments)(vae_params, b)) for b in batches], axis=0)
+  std = float(np.sqrt(max(m[1] - m[0] ** 2, 0.0)))
   if not np.isfinite(std) or std <= 0:
     raise FloatingPointError(f"latent scale measurement failed: latent std = {std}")
   return 1.0 / std
