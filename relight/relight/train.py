@@ -68,13 +68,14 @@ def model_lib():
     unet = importlib.import_module("relight.unet")
     vae = importlib.import_module("relight.vae")
     raymap = importlib.import_module("relight.raymap")
-    diffusion = importlib.import_module("relight.diffusion")
+    losses = importlib.import_module("relight.losses")
+    sampling = importlib.import_module("relight.sampling")
     schedule = importlib.import_module("relight.schedule")
     _MODEL_LIB = SimpleNamespace(
         UNetConfig=unet.UNetConfig, MultiviewUNet=unet.MultiviewUNet,
-        VAEConfig=vae.VAEConfig, KLAutoencoder=vae.KLAutoencoder,
-        raymaps=raymap.raymaps, diffusion_loss=diffusion.diffusion_loss,
-        vae_loss=vae.vae_loss, sample=diffusion.sample, NoiseSchedule=schedule.NoiseSchedule)
+        VAEConfig=vae.VAEConfig, KLAutoencoder=vae.KLAutoencoder, host_init=unet.host_init,
+        raymaps=raymap.raymaps, diffusion_loss=losses.diffusion_loss,
+        vae_loss=losses.vae_loss, sample=sampling.sample, NoiseSchedule=schedule.NoiseSchedule)
   return _MODEL_LIB
 
 
@@ -144,9 +145,13 @@ def optimizer(clip_norm: float, b1: float = 0.9, b2: float = 0.999, eps: float =
 def build_models(unet_config, vae_config, seed: int):
   """(unet, vae) NNX modules; parameters do not depend on N."""
   lib = model_lib()
-  unet = lib.MultiviewUNet(unet_config, rngs=nnx.Rngs(seed))
-  vae = lib.KLAutoencoder(vae_config, rngs=nnx.Rngs(seed + 1))
-  return unet, vae
+  make_unet = lambda: lib.MultiviewUNet(unet_config, rngs=nnx.Rngs(seed))
+  make_vae = lambda: lib.KLAutoencoder(vae_config, rngs=nnx.Rngs(seed + 1))
+  host_init = getattr(lib, "host_init", None)
+  if host_init is None:  # flax's own init
+    return make_unet(), make_vae()
+  # numpy draws on the host: eager flax init compiles one program per shape.
+  return host_init(make_unet, seed), host_init(make_vae, seed + 1)
 
 
 def split_params(model):
@@ -221,7 +226,7 @@ class StepFns:
     rays = jax.vmap(lambda c2w, k: lib.raymaps(c2w, k, latent_hw, image_hw, 0))(
         batch["camera_to_world"], batch["intrinsics"])
     ref = jnp.zeros((b, n) + latent_hw + (1,), cond.dtype).at[:, 0].set(1.0)
-    return {"latents": target, "cond_latents": cond, "raymaps": rays.astype(cond.dtype),
+    return {"target_latents": target, "cond_latents": cond, "raymaps": rays.astype(cond.dtype),
             "reference_map": ref}
 
   def unet_update(self, unet_part, latent_batch, rng, lr, step):
@@ -258,7 +263,7 @@ def measure_latent_scale(fns: StepFns, vae_params, batches) -> float:
   the batch spans several hosts.
   """
   def moments(p, b):
-    z = fns.encode(p, b, 1.0)["latents"].astype(jnp.float32)
+    z = fns.encode(p, b, 1.0)["target_latents"].astype(jnp.float32)
     return jnp.stack([jnp.mean(z), jnp.mean(z * z)])
 
   m = np.mean([np.asarray(jax.jit(moments)(vae_params, b)) for b in batches], axis=0)

@@ -83,7 +83,7 @@ def raymaps(c2w, intrinsics, latent_hw, image_hw, ref_index=0):
 
 
 def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, compute_dtype=jnp.float32):
-  x0 = batch["latents"]
+  x0 = batch["target_latents"]
   k_t, k_n, k_d = jax.random.split(rng, 3)
   t = jax.random.uniform(k_t, (x0.shape[0],), minval=1.0, maxval=999.0)
   eps = jax.random.normal(k_n, x0.shape)
