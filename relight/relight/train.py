@@ -523,6 +523,7 @@ def main(argv=None):
   args = parser.parse_args(argv)
   if args.coordinator:
     jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+  model_lib()  # registers the model's gin configurables (UNetConfig, VAEConfig, NoiseSchedule)
   gin.parse_config_files_and_bindings(args.gin_configs, args.gin_bindings)
   result = train(args.out)
   _log(f"done: step {result['step']} stage {result['stage']} loss {result['loss']:.5f}"

@@ -1,0 +1,84 @@
+"""The relight CLI: any N in groups that all include the reference; lit-alike
+scenes are skipped with a message; export/load of an inference checkpoint."""
+import numpy as np
+import pytest
+
+import train_standin
+from eval.scene import load_scene, load_split
+from eval.toy_scene import write_toy_scene
+from relight import cli, train
+
+train_standin.install()
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+  root = tmp_path_factory.mktemp("cli")
+  dataset = train_standin.write_toy_dataset(root / "ds", num_scenes=2, num_train=4, size=16)
+  run = dict(train_standin.TINY_RUN, stages=[{"frames": 3, "steps": 2, "lr": 1e-3}], checkpoint_every=10)
+  train.train(root / "run", dataset=dataset, num_devices=1, **run)
+  return cli.export(root / "run", root / "export")
+
+
+def test_groups_cover_every_view_once_with_the_reference():
+  assert cli.relight_groups(7, 0, 3) == [[0, 1, 2], [0, 3, 4], [0, 5, 6]]
+  assert cli.relight_groups(6, 2, 4) == [[2, 0, 1, 3], [2, 4, 5]]
+  with pytest.raises(ValueError):
+    cli.relight_groups(4, 0, 1)
+
+
+@pytest.mark.parametrize("reference", [0, 4])
+def test_relights_a_scene_of_any_n_in_groups(checkpoint, tmp_path, reference, capsys):
+  scene_dir = tmp_path / "in"
+  write_toy_scene(scene_dir, num_train=7, num_test=2, size=32, seed=5)  # 7 lights
+  out = tmp_path / "out"
+  rc = cli.main(["relight", "--checkpoint", str(checkpoint), "--scene", str(scene_dir), "--out", str(out),
+                 "--group-size", "3", "--steps", "2", "--reference", str(reference), "--no-progress"])
+  assert rc == 0
+  assert "in 3 groups" in capsys.readouterr().out
+  src, dst = load_scene(scene_dir), load_scene(out)  # a valid scene folder
+  groups = dst.provenance["relight"]["groups"]
+  assert all(g[0] == reference for g in groups)
+  assert sorted(v for g in groups for v in g[1:]) == sorted(set(range(7)) - {reference})
+  ref_id = src.frames_in("train")[reference].illumination
+  assert dst.illumination_ids("train") == [ref_id] * 7 and dst.reference_index == reference
+  a, b = load_split(src, "train", color_space="srgb"), load_split(dst, "train", color_space="srgb")
+  assert b.images.shape == a.images.shape and np.all(np.isfinite(b.images))
+  np.testing.assert_array_equal(b.images[reference], a.images[reference])
+  changed = [v for v in range(7) if v != reference and np.abs(b.images[v] - a.images[v]).max() > 1e-3]
+  assert len(changed) == 6
+  assert [f.name for f in dst.frames_in("test")] == [f.name for f in src.frames_in("test")]
+
+
+def test_skips_a_scene_lit_alike(checkpoint, tmp_path, capsys):
+  scene_dir = tmp_path / "alike"
+  write_toy_scene(scene_dir, num_train=5, num_test=1, size=16, num_lights=1)
+  rc = cli.main(["relight", "--checkpoint", str(checkpoint), "--scene", str(scene_dir),
+                 "--out", str(tmp_path / "o"), "--no-progress"])
+  assert rc == 0
+  msg = capsys.readouterr().out
+  assert "skipped" in msg and "illumination id 'light_00'" in msg
+  a = load_split(load_scene(scene_dir), "train")
+  b = load_split(load_scene(tmp_path / "o"), "train")
+  np.testing.assert_array_equal(a.images, b.images)
+
+
+def test_measured_consistency_test():
+  rng = np.random.default_rng(0)
+  base = rng.uniform(0.2, 0.8, (1, 8, 8, 3))
+  same = np.repeat(base, 4, 0) * rng.uniform(0.98, 1.02, (4, 1, 1, 1))  # 2% exposure jitter
+  assert cli.measured_lit_alike(same, None)[0]
+  tinted = same.copy()
+  tinted[2] *= np.array([1.3, 1.0, 0.7])  # a warm light on one view
+  assert not cli.measured_lit_alike(tinted, None)[0]
+  darker = same.copy()
+  darker[1] *= 0.5
+  assert not cli.measured_lit_alike(darker, None)[0]
+
+
+def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
+  scene_dir = tmp_path / "s"
+  write_toy_scene(scene_dir, num_train=3, num_test=1, size=16)
+  rc = cli.main(["relight", "--checkpoint", str(tmp_path / "nope"), "--scene", str(scene_dir),
+                 "--out", str(tmp_path / "o"), "--no-progress"])
+  assert rc == 2 and "neither an export" in capsys.readouterr().err
