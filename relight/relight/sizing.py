@@ -41,19 +41,17 @@ def _bytes(mem, name):
   return int(getattr(mem, name, 0) or 0)
 
 
-def size_step(*, config: str = "paper", fsdp: int = 1, frames: int | None = None,
-              image_size: int | None = None, per_device_batch: int = 1, compile: bool = True) -> dict:
-  """Sizing report of the denoiser train step on all of this process's devices."""
+def unet_train_step(*, config: str = "paper", fsdp: int = 1, frames: int | None = None,
+                    image_size: int | None = None, per_device_batch: int = 1):
+  """(jitted sharded denoiser step, abstract args, facts) on all of this process's devices."""
   lib = train_lib.model_lib()
   preset = dict(PAPER if config == "paper" else TINY)
   frames = frames or preset["frames"]
   image_size = image_size or preset["image_size"]
   unet_cfg = lib.UNetConfig.paper() if config == "paper" else lib.UNetConfig()
   vae_cfg = lib.VAEConfig.paper() if config == "paper" else lib.VAEConfig()
-  down = vae_cfg.downsampling
-  latent = image_size // down
+  latent = image_size // vae_cfg.downsampling
   mesh = mesh_lib.make_mesh(None, fsdp)
-  devices = mesh.devices.size
   batch = per_device_batch * mesh_lib.batch_parallelism(mesh)
   dtype = jnp.dtype(preset["compute_dtype"])
 
@@ -62,7 +60,6 @@ def size_step(*, config: str = "paper", fsdp: int = 1, frames: int | None = None
   params = nnx.to_pure_dict(params)
   tx = train_lib.optimizer(1.0)
   part = {"params": params, "opt": jax.eval_shape(tx.init, params), "ema": params}
-  num_params = sum(math.prod(p.shape) for p in jax.tree.leaves(params))
   c = unet_cfg.latent_channels
   latents = jax.ShapeDtypeStruct((batch, frames, latent, latent, c), jnp.float32)
   latent_batch = {"target_latents": latents, "cond_latents": latents,
@@ -74,18 +71,28 @@ def size_step(*, config: str = "paper", fsdp: int = 1, frames: int | None = None
   step = jax.jit(lambda p, b, r, lr, s: fns.unet_update(p, b, r, lr, s),
                  in_shardings=(state_sh, mesh_lib.batch_shardings(mesh, latent_batch), rep, rep, rep),
                  out_shardings=(state_sh, rep), donate_argnums=(0,))
-  t0 = time.perf_counter()
-  lowered = step.lower(part, latent_batch, jax.eval_shape(lambda: jax.random.key(0)),
-                       jax.ShapeDtypeStruct((), jnp.float32), jax.ShapeDtypeStruct((), jnp.int32))
-  t_lower = time.perf_counter() - t0
-  report = {
+  args = (part, latent_batch, jax.eval_shape(lambda: jax.random.key(0)),
+          jax.ShapeDtypeStruct((), jnp.float32), jax.ShapeDtypeStruct((), jnp.int32))
+  num_params = sum(math.prod(p.shape) for p in jax.tree.leaves(params))
+  facts = {
       "config": config, "image_size": image_size, "latent_hw": [latent, latent], "frames": frames,
       "tokens_per_scene_top_level": frames * latent * latent, "global_batch_scenes": batch,
-      "per_device_batch": per_device_batch, "mesh": dict(mesh.shape), "devices": devices,
+      "per_device_batch": per_device_batch, "mesh": dict(mesh.shape), "devices": mesh.devices.size,
       "compute_dtype": str(dtype), "unet_params": num_params, "unet_config": train_lib._config_dict(unet_cfg),
       "state_bytes_total": 4 * 4 * num_params,  # params + EMA + Adam mu, nu (f32)
-      "lower_seconds": round(t_lower, 2),
   }
+  return step, args, facts, (mesh, state_sh)
+
+
+def size_step(*, config: str = "paper", fsdp: int = 1, frames: int | None = None,
+              image_size: int | None = None, per_device_batch: int = 1, compile: bool = True) -> dict:
+  """Sizing report of the denoiser train step on all of this process's devices."""
+  step, args, report, _ = unet_train_step(config=config, fsdp=fsdp, frames=frames,
+                                          image_size=image_size, per_device_batch=per_device_batch)
+  devices = report["devices"]
+  t0 = time.perf_counter()
+  lowered = step.lower(*args)
+  report["lower_seconds"] = round(time.perf_counter() - t0, 2)
   pre = lowered.cost_analysis() or {}
   if isinstance(pre, (list, tuple)):
     pre = pre[0] if pre else {}

@@ -1,0 +1,33 @@
+"""Sizing on the tiny config: abstract build, lowered + compiled sharded step,
+XLA cost and memory analyses that track the model and the mesh."""
+import math
+
+import jax
+import pytest
+from flax import nnx
+
+from relight import sizing, unet
+
+
+def brute_force_param_count(config):
+  # Instantiate for real (tiny) and count array elements: no eval_shape involved.
+  model = unet.MultiviewUNet(config, rngs=nnx.Rngs(0))
+  return sum(x.size for x in jax.tree.leaves(nnx.state(model, nnx.Param)))
+
+
+@pytest.mark.slow  # one compile of the tiny UNet train step on 8 devices (~1-2 min CPU)
+def test_tiny_sizing_report_on_8_devices():
+  report = sizing.size_step(config="tiny", frames=2, image_size=32)
+  assert report["devices"] == 8 and report["mesh"] == {"data": 8, "fsdp": 1}
+  assert report["unet_params"] == brute_force_param_count(unet.UNetConfig())
+  m = report["per_device_memory"]
+  # Replicated data parallelism: every device holds params + EMA + Adam mu, nu.
+  assert m["argument_size_in_bytes"] >= 16 * report["unet_params"]
+  assert m["alias_size_in_bytes"] >= 16 * report["unet_params"] * 0.99  # the state is donated
+  assert m["temp_size_in_bytes"] > 0
+  assert math.isfinite(report["flops_per_step"]) and report["flops_per_step"] > 0
+  # FLOPs of a step grow with the views per scene (lowered module, no compile).
+  more = sizing.size_step(config="tiny", frames=8, image_size=32, compile=False)
+  ratio = more["flops_per_step_unpartitioned"] / report["flops_per_step_unpartitioned"]
+  assert 3.0 < ratio < 5.0, ratio
+  assert "FLOPs/step" in sizing.summary(report)
