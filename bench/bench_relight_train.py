@@ -46,7 +46,8 @@ def concrete(args, mesh_info):
   mesh, state_sh = mesh_info
   part, batch, _, _, _ = args
   rng = np.random.default_rng(0)
-  draw = lambda s: 0.02 * rng.standard_normal(s.shape).astype(np.float32)
+  draw = lambda s: ((0.02 * rng.standard_normal(s.shape)).astype(s.dtype)
+                    if jnp.issubdtype(s.dtype, jnp.floating) else np.zeros(s.shape, s.dtype))
   part = jax.device_put(jax.tree.map(draw, part), state_sh)
   batch = {k: jnp.asarray(rng.standard_normal(v.shape).astype(np.float32)) for k, v in batch.items()}
   batch["reference_map"] = jnp.zeros_like(batch["reference_map"]).at[:, 0].set(1.0)
