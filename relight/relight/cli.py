@@ -51,14 +51,19 @@ def _config(cls, d: dict):
   return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in fields})
 
 
+def _path_key(path) -> str:
+  """'/'-joined path; list indices and their string form (after orbax) read alike."""
+  return "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
+
+
 def _flat(tree) -> dict:
-  return {jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree_util.tree_flatten_with_path(tree)[0]}
+  return {"/" + _path_key(p): np.asarray(x) for p, x in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
 def _unflat(template, flat: dict, where):
   leaves = []
   for p, x in jax.tree_util.tree_flatten_with_path(template)[0]:
-    key = jax.tree_util.keystr(p)
+    key = "/" + _path_key(p)
     if key not in flat or flat[key].shape != x.shape:
       raise InputError(where, f"checkpoint lacks or mis-shapes parameter {key}")
     leaves.append(jnp.asarray(flat[key], x.dtype))

@@ -82,3 +82,13 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
   rc = cli.main(["relight", "--checkpoint", str(tmp_path / "nope"), "--scene", str(scene_dir),
                  "--out", str(tmp_path / "o"), "--no-progress"])
   assert rc == 2 and "neither an export" in capsys.readouterr().err
+
+
+def test_export_keys_match_list_indices_after_orbax():
+  # nnx.List params have int keys; orbax restores them as strings: both must match.
+  template = {"down": {0: {"w": np.zeros(2, np.float32)}, 1: {"w": np.zeros(3, np.float32)}}}
+  restored = {"down": {"0": {"w": np.ones(2, np.float32)}, "1": {"w": np.full(3, 2.0, np.float32)}}}
+  tree = cli._unflat(template, cli._flat(restored), "ckpt")
+  np.testing.assert_array_equal(tree["down"][1]["w"], [2.0, 2.0, 2.0])
+  with pytest.raises(Exception, match="lacks or mis-shapes"):
+    cli._unflat({"down": {0: {"w": np.zeros(5)}}}, cli._flat(restored), "ckpt")
