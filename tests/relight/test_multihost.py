@@ -47,7 +47,7 @@ def test_two_processes_match_one_device(dataset, tmp_path):
   assert json.loads((out / "run.json").read_text())["mesh"] == {"data": 8, "fsdp": 1}  # one mesh over both hosts' 8 devices
   np.testing.assert_allclose(train_standin.read_losses(out), train_standin.read_losses(tmp_path / "one"),
                              rtol=2e-5)
-  got, record = train_standin.final_params(out)
+  got, record = train_standin.final_params(out, like=ref["state"])
   assert int(got["step"]) == 8 and record["stage"] == 2
   for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(jax.device_get(ref["state"]))):
     np.testing.assert_allclose(a, np.asarray(b), rtol=2e-5, atol=2e-6)

@@ -209,12 +209,17 @@ def read_losses(run_dir):
     return [(int(r["step"]), float(r["loss"])) for r in csv.DictReader(f)]
 
 
-def final_params(run_dir, step=None):
-  """Numpy params/EMA/opt of a run's checkpoint (restored without a target)."""
+def final_params(run_dir, step=None, like=None):
+  """Numpy params/EMA/opt of a run's checkpoint; `like` (a state of the same
+  structure) gives a one-device target, needed when other processes saved it."""
   import orbax.checkpoint as ocp
   mngr = ocp.CheckpointManager(f"{run_dir}/checkpoints")
   step = mngr.latest_step() if step is None else step
-  out = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
+  target = None
+  if like is not None:
+    one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=one), like)
+  out = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target),
                                                    record=ocp.args.JsonRestore()))
   mngr.close()
   return jax.tree.map(lambda x: __import__("numpy").asarray(x), out["state"]), out["record"]
