@@ -82,7 +82,13 @@ def apply_skips(model_config, data, skip_config: SkipConfig | None = None):
     model_config = _replace(model_config, messages, "bounded_box", True,
                             "training frames have masks: bounded object box and known background "
                             "instead of scene contraction")
-  if skip_config.no_embeddings_if_lit_alike and scene.lit_alike():
+  # A scene harmonized by relight carries the reference's illumination id on every
+  # frame, but its images are lit alike only approximately: that residual is what
+  # the shading embedding exists to absorb, so it is kept.
+  harmonized = "relight" in scene.provenance
+  if harmonized:
+    log.info("scene was harmonized by relight: per-image embeddings kept despite one illumination id")
+  if skip_config.no_embeddings_if_lit_alike and scene.lit_alike() and not harmonized:
     model_config = _replace(model_config, messages, "appearance", "none",
                             f"all training frames share illumination {scene.illumination_ids()[0]!r}: "
                             "no per-image embeddings")

@@ -90,6 +90,12 @@ def test_skips_follow_the_scene_and_are_logged(toy, tmp_path, caplog):
   out, messages = skips.apply_skips(cfg, data_lib.SceneData(root))
   assert out.appearance == "none" and out.cast_reflections is True
   assert any("illumination" in m for m in messages)
+  # The same scene as relight writes it (harmonized to one id): embeddings are kept.
+  scene.provenance["relight"] = {"reference": 0}
+  save_scene(scene)
+  out, messages = skips.apply_skips(cfg, data_lib.SceneData(root))
+  assert out.appearance == "shading_embedding"
+  assert not any("illumination" in m for m in messages)
 
 
 def test_diffuse_measurement():
