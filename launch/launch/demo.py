@@ -1,6 +1,6 @@
 """The main job on the built-in scene: datagen -> relight -> nerfcast -> eval.
 
-  python -m launch.demo --out runs/demo [--size 64] [--steps 1500]
+  python -m launch.demo --out runs/demo [--size 64] [--steps 200] [--batch_size 512]
 
 1. datagen renders the built-in shiny scene (16 training views, each under a
    different lighting, 8 test views under the reference lighting).
@@ -30,7 +30,8 @@ def main(argv=None) -> None:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--out", type=Path, default=Path("runs/demo"))
   p.add_argument("--size", type=int, default=64, help="image resolution of the built-in scene")
-  p.add_argument("--steps", type=int, default=None, help="nerfcast steps per run (default: the config's)")
+  p.add_argument("--steps", type=int, default=200, help="nerfcast steps per run (CPU demo scale)")
+  p.add_argument("--batch_size", type=int, default=512, help="nerfcast rays per step")
   p.add_argument("--checkpoint", type=Path, default=CHECKPOINT, help="relighting model checkpoint")
   args = p.parse_args(argv)
   out = args.out.resolve()
@@ -54,15 +55,14 @@ def main(argv=None) -> None:
     train_scenes = {}
   train_scenes["raw + appearance emb."] = (scene_dir, "appearance_embedding")
 
-  bindings = [f"TrainConfig.max_steps = {args.steps}"] if args.steps else []
+  bindings = [f"TrainConfig.max_steps = {args.steps}", f"TrainConfig.batch_size = {args.batch_size}"]
   for label, (train_scene, variant) in train_scenes.items():
     key = variant if train_scene == scene_dir else f"{variant}_relit"
     run_dir = out / "nerfcast" / key
     cmd = python_module("nerfcast.train", "--scene", train_scene, "--out", run_dir, "--no_progress",
                         "--gin_configs", REPO / "gin_configs/nerfcast/cpu_small.gin",
                         REPO / f"gin_configs/nerfcast/{variant}.gin")
-    if bindings:
-      cmd += ["--gin_bindings", *bindings]
+    cmd += ["--gin_bindings", *bindings]
     run_step(out, f"nerfcast_{key}", cmd)
     # Test views are scored against the original scene's ground truth.
     run_step(out, f"render_{key}", python_module("nerfcast.render_cli", "--run", run_dir, "--scene", scene_dir,
