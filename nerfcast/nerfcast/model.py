@@ -14,6 +14,8 @@ Pipeline of one batch of rays (see docs/nerfcast_model.md for the figure):
      appearance="shading_embedding": n_i(x) = normalize(MLP([b(x), v_i])),
        `shading_mlp_depth` x `shading_mlp_width` (paper: 3 x 128);
      otherwise Ref-NeRF's image-independent normalize(Linear(b)).
+   Both read b through a stop-gradient (`normal_head_geometry_grad`): the
+   steep gradient of enc(d') w.r.t. the normals must not reach the geometry.
 3. Everything is volume-rendered per ray. At the expected termination point
    x = o + depth d with rendered predicted normal n: d' = d - 2 (n.d) n.
 4. Cone casting (reflections and cast_reflections): K = `num_cone_rays`
@@ -29,12 +31,13 @@ Pipeline of one batch of rays (see docs/nerfcast_model.md for the figure):
      "surface": the apex is x itself.
    Secondary samples: `num_secondary_samples` stratified in the same spacing
    as primary rays, from secondary_near to secondary_far (box: to the box
-   exit); density and bottleneck come from the final field; the rendered
+   exit); density and bottleneck come from the final field (density and the
+   origin x stop-gradient unless `secondary_geometry_grad`); the rendered
    bottlenecks and accumulations are averaged over K and decoded, with the
    encoding of d' and the roughness, into the reflected colour.
 5. Colour: specular = beta * reflected + (1 - beta) * view-dependent MLP
    ([b, enc(d'), n.d, roughness]), beta a rendered learned blend (paper
-   silent); rgb = clip(diffuse + tint * specular + (1 - acc) * background).
+   silent; starts at sigmoid(`blend_bias`) so the view branch leads early); rgb = clip(diffuse + tint * specular + (1 - acc) * background).
    reflections=False: the view-dependent MLP on the view direction d only and
    no cone casting (the "no reflections" baseline); cast_reflections=False (a
    diffuse scene): the view MLP on d', no secondary rays.
@@ -118,6 +121,20 @@ class NerfCastConfig:
   secondary_far: float = 100.
   cone_origin: str = 'footprint'
   max_lobe_radius: float = 1.
+  # Secondary rays read the field's density but do not train it (nor move the
+  # primary termination point): geometry is learned from the primary rays only,
+  # so the reflected branch cannot grow floaters along secondary rays.
+  secondary_geometry_grad: bool = False
+  # Initial blend beta = sigmoid(blend_bias): the view-dependent branch
+  # dominates at first, while the cone features are still garbage.
+  blend_bias: float = -2.
+  # Predicted / shading normals read the geometry bottleneck b but send it no
+  # gradient (they learn through their own heads, the shading codes, the normal
+  # tie and d'). With it, the steep gradient of enc(d') w.r.t. the normals
+  # flowed through the normal head into b, the final field's MLP and its grid,
+  # and wrecked the geometry: shiny_demo 16px, 100 steps, cast_reflections=False:
+  # 10.24 dB with it vs 21.06 dB without (no-reflections baseline 15.30 dB).
+  normal_head_geometry_grad: bool = False
   # Loss weights (nerfcast.losses).
   charbonnier_eps: float = 1e-3
   rgb_weight: float = 1.
@@ -202,7 +219,7 @@ class NerfCastModel(nnx.Module):
     enc = _dir_enc_dim(c.dir_enc_degree)
     self.view_mlp = field_lib.MLP(b + enc + 2 + app, c.color_width, c.color_depth, 3, rngs=rngs)
     if c.casts_cones:
-      self.blend_head = field_lib.Dense(b, 1, rngs=rngs)
+      self.blend_head = field_lib.Dense(b, 1, rngs=rngs, bias_init=c.blend_bias)
       self.reflection_mlp = field_lib.MLP(b + 1 + enc + 1 + app, c.color_width, c.color_depth, 3,
                                           rngs=rngs)
 
@@ -335,13 +352,14 @@ class NerfCastModel(nnx.Module):
       a = jnp.broadcast_to(a, x.shape[:-1] + (a.shape[-1],)).astype(x.dtype)
       return jnp.concatenate([x, a], -1)
 
+    b_normals = b if c.normal_head_geometry_grad else jax.lax.stop_gradient(b)
     if self.use_shading:
       v = self._codes(self.shading_codes, ids).astype(cd)
       v = jnp.broadcast_to(v[:, None, :], (b.shape[0], n_samples, v.shape[-1]))
       normals_pred = nmath.safe_normalize(
-          self.shading_mlp(jnp.concatenate([b, v], -1), cd).astype(jnp.float32))
+          self.shading_mlp(jnp.concatenate([b_normals, v], -1), cd).astype(jnp.float32))
     else:
-      normals_pred = nmath.safe_normalize(self.normal_head(b, cd).astype(jnp.float32))
+      normals_pred = nmath.safe_normalize(self.normal_head(b_normals, cd).astype(jnp.float32))
     diffuse = jax.nn.sigmoid(self.diffuse_head(with_app(b, True), cd).astype(jnp.float32))
     tint = jax.nn.sigmoid(self.tint_head(b, cd).astype(jnp.float32))
     roughness = jax.nn.softplus(self.roughness_head(b, cd).astype(jnp.float32))
@@ -364,6 +382,8 @@ class NerfCastModel(nnx.Module):
     if c.casts_cones:
       lobe = jnp.minimum(radii + r_rough, c.max_lobe_radius)
       x_bar = origins + depth[:, None] * dirs
+      if not c.secondary_geometry_grad:
+        x_bar = jax.lax.stop_gradient(x_bar)
       f_ref, acc_ref = self._cast_cones(x_bar, refl, lobe, radii * depth[:, None], noise, cd)
       ref_in = jnp.concatenate([f_ref, acc_ref, enc, r_rough], -1)
       c_ref = jax.nn.sigmoid(self.reflection_mlp(with_app(ref_in, False), cd).astype(jnp.float32))
@@ -416,6 +436,8 @@ class NerfCastModel(nnx.Module):
                                     c.multisample_radius_scale, c.multisample_std_scale)
     gx, gs = self._grid_inputs(means, stds)
     raw, b = self.field(gx, gs, cd)
+    if not c.secondary_geometry_grad:
+      raw = jax.lax.stop_gradient(raw)
     density = self._density(raw, jnp.mean(means, -2))
     weights, _, _ = render.compute_alpha_weights(density, tdist, cone_dirs)
     feats = render.expected(weights, b)  # [R, K, B]
