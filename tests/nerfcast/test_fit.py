@@ -6,7 +6,8 @@
   like the reference), cone casting reaches a higher test PSNR than the
   no-reflection baseline after the same number of steps; both runs' times are
   printed (equal steps, not equal seconds: the machine is shared, so seconds are
-  noisy).
+  noisy). Measured after the normal-head stop-gradient fix: 21.75 dB (101 s)
+  vs 21.02 dB (23 s); before it 12.49 vs 18.15 dB.
 Both need the real model (nerfcast.model) and datagen (mitsuba); without them
 they skip, saying which is missing.
 """
@@ -80,10 +81,6 @@ def test_mirror_sphere_reaches_the_stated_psnr(mirror_scene):
   assert metrics["psnr"] >= MIRROR_TARGET_PSNR
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "measured with nerfcast-model 7350417 (first, untested increment): after 150 steps cone casting "
-    "reached 12.49 dB vs 18.15 dB without reflections; strict, so a fixed model makes this XPASS and fail "
-    "until the marker is removed"))
 def test_cone_casting_beats_no_reflections_on_a_shiny_scene(shiny_scene):
   full, t_full, _ = _fit(shiny_scene, _small(appearance="none"), SHINY_STEPS, image_set="relit_gt")
   base, t_base, _ = _fit(shiny_scene, _small(appearance="none", reflections=False, cast_reflections=False),
