@@ -37,8 +37,6 @@ pytestmark = [pytest.mark.slow, pytest.mark.mitsuba]
 
 def _need_real_stack():
   datagen = pytest.importorskip("datagen", reason="datagen (mitsuba extra) not installed")
-  if not hasattr(datagen, "builtin_scene"):
-    pytest.skip("datagen.builtin_scene is not in this checkout yet")
   os.environ.setdefault("DRJIT_LIBLLVM_PATH", "/usr/lib/x86_64-linux-gnu/libLLVM-19.so")
   return datagen
 
