@@ -25,6 +25,7 @@ import numpy as np
 
 from eval import cameras
 from eval import imageio
+from eval.atomic import atomic_write_text
 from eval.errors import InputError
 from eval.scene import Bounds, Frame, Intrinsics, Scene, save_scene, set_default_reference, load_scene
 
@@ -123,7 +124,6 @@ def export_nerf_synthetic(scene: Scene, out) -> None:
     meta = {"camera_angle_x": float(cameras.camera_angle_x_from_focal(intr.fx, intr.width)),
             "frames": [{"file_path": _rel(scene.path(f.image), out),
                         "transform_matrix": np.asarray(f.camera_to_world).tolist()} for f in frames]}
-    from eval.atomic import atomic_write_text
     atomic_write_text(out / f"transforms_{split}.json", json.dumps(meta, indent=1))
 
 

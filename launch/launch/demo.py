@@ -45,7 +45,7 @@ def main(argv=None) -> None:
 
   relit_dir = out / "relit"
   methods = {}
-  if (args.checkpoint / "README.md").exists() or any(args.checkpoint.glob("*")):
+  if (args.checkpoint / "relight_export.json").exists():  # what relight.cli loads
     run_step(out, "relight", python_module("relight.cli", "relight", "--checkpoint", args.checkpoint,
                                            "--scene", scene_dir, "--out", relit_dir),
              outputs=[relit_dir / "scene.json"])
