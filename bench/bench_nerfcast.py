@@ -144,6 +144,7 @@ def main(argv=None) -> int:
   parser.add_argument("--batch", type=int, default=1024, help="rays per train step in the throughput part")
   parser.add_argument("--steps", type=int, default=10, help="timed train steps in the throughput part")
   parser.add_argument("--skip_throughput", action="store_true")
+  parser.add_argument("--throughput_only", action="store_true", help="part 1 only")
   parser.add_argument("--gin_bindings", nargs="*", default=[], help="extra bindings for every run")
   parser.add_argument("--out", default=str(ROOT / "runs" / "bench_nerfcast"))
   args = parser.parse_args(argv)
@@ -168,6 +169,8 @@ def main(argv=None) -> int:
   scenes = make_scenes(out, size, args.scenes.split(","))
   if not args.skip_throughput:
     throughput(next(iter(scenes.values())), variants, batch, steps, extra)
+  if args.throughput_only:
+    return 0
   print(f"\n== test PSNR against training seconds ({size}x{size}, image set {args.image_set or 'raw'})")
   rows = psnr_vs_time(scenes, variants, budgets, args.image_set, extra)
   with open(out / "psnr_vs_time.csv", "w", newline="") as f:

@@ -93,6 +93,21 @@ def _mean_row(rows, group, method):
                and r["scene"] == MEAN), None)
 
 
+def summary_cells(rows: list[dict], groups, methods) -> list[tuple[str, list[tuple[str, bool]]]]:
+  """Paper-layout cells: per method, (text, is best in its group) for each group x metric."""
+  means = {g: [r for r in rows if r["group"] == g and r["scene"] == MEAN] for g in groups}
+  out = []
+  for method in methods:
+    cells = []
+    for g in groups:
+      row = _mean_row(rows, g, method)
+      for key, _, arrow, fmt in METRICS:
+        value = None if row is None else row[key]
+        cells.append((_fmt(value, fmt), value is not None and value == _best(means[g], key, arrow)))
+    out.append((method, cells))
+  return out
+
+
 def markdown(results: list[dict]) -> str:
   """Paper-layout summary (Method | PSNR SSIM LPIPS per group), then per-scene tables."""
   protocol = protocol_of(results)
@@ -101,17 +116,8 @@ def markdown(results: list[dict]) -> str:
   out = [f"_{protocol_line(protocol)}_", ""]
   header = ["Method"] + [f"{g} {name}{arrow}" for g in groups for _, name, arrow, _ in METRICS]
   out += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-  means = {g: [r for r in rows if r["group"] == g and r["scene"] == MEAN] for g in groups}
-  for method in methods:
-    cells = [method]
-    for g in groups:
-      row = _mean_row(rows, g, method)
-      for key, _, arrow, fmt in METRICS:
-        value = None if row is None else row[key]
-        text = _fmt(value, fmt)
-        cells.append(f"**{text}**" if value is not None and value == _best(means[g], key, arrow)
-                     else text)
-    out.append("| " + " | ".join(cells) + " |")
+  for method, cells in summary_cells(rows, groups, methods):
+    out.append("| " + " | ".join([method] + [f"**{t}**" if best else t for t, best in cells]) + " |")
   for g in groups:
     out += ["", f"### {g}", "", "| Scene | Method | PSNR↑ | SSIM↑ | LPIPS↓ |",
             "|---|---|---|---|---|"]
@@ -119,6 +125,29 @@ def markdown(results: list[dict]) -> str:
       scene = "**mean**" if r["scene"] == MEAN else r["scene"]
       out.append(f"| {scene} | {r['method']} | "
                  + " | ".join(_fmt(r[k], fmt) for k, _, _, fmt in METRICS) + " |")
+  return "\n".join(out) + "\n"
+
+
+def html(results: list[dict]) -> str:
+  """The paper-layout summary and the per-scene rows as HTML tables (best values bold)."""
+  from html import escape
+  protocol = protocol_of(results)
+  rows = scene_rows(results)
+  groups, methods = groups_of(rows), methods_of(rows)
+  head = "".join(f'<th colspan="3">{escape(g)}</th>' for g in groups)
+  sub = "".join(f"<th>{name}{arrow}</th>" for _ in groups for _, name, arrow, _ in METRICS)
+  out = [f"<p><i>{escape(protocol_line(protocol))}</i></p>", '<table class="summary">',
+         f"<tr><th rowspan=\"2\">Method</th>{head}</tr>", f"<tr>{sub}</tr>"]
+  for method, cells in summary_cells(rows, groups, methods):
+    tds = "".join(f"<td><b>{t}</b></td>" if best else f"<td>{t}</td>" for t, best in cells)
+    out.append(f"<tr><td>{escape(method)}</td>{tds}</tr>")
+  out += ["</table>", '<table class="scenes">',
+          "<tr><th>Group</th><th>Scene</th><th>Method</th><th>PSNR↑</th><th>SSIM↑</th><th>LPIPS↓</th></tr>"]
+  for r in rows:
+    scene = "<b>mean</b>" if r["scene"] == MEAN else escape(r["scene"])
+    tds = "".join(f"<td>{_fmt(r[k], fmt)}</td>" for k, _, _, fmt in METRICS)
+    out.append(f"<tr><td>{escape(r['group'])}</td><td>{scene}</td><td>{escape(r['method'])}</td>{tds}</tr>")
+  out.append("</table>")
   return "\n".join(out) + "\n"
 
 
@@ -151,7 +180,6 @@ def latex(results: list[dict]) -> str:
   protocol = protocol_of(results)
   rows = scene_rows(results)
   groups, methods = groups_of(rows), methods_of(rows)
-  means = {g: [r for r in rows if r["group"] == g and r["scene"] == MEAN] for g in groups}
   cols = "l" + "ccc" * len(groups)
   out = [f"% {protocol_line(protocol)}",
          f"% protocol params: {json.dumps(protocol, sort_keys=True)}",
@@ -163,15 +191,9 @@ def latex(results: list[dict]) -> str:
   out.append(" & ".join(["Method"] + [f"{name}{arrows[arrow]}" for _ in groups
                                       for _, name, arrow, _ in METRICS]) + r" \\")
   out.append(r"\midrule")
-  for method in methods:
-    cells = [_tex_escape(method)]
-    for g in groups:
-      row = _mean_row(rows, g, method)
-      for key, _, arrow, fmt in METRICS:
-        value = None if row is None else row[key]
-        text = "--" if value is None else fmt.format(value)
-        cells.append(rf"\textbf{{{text}}}" if value is not None
-                     and value == _best(means[g], key, arrow) else text)
-    out.append(" & ".join(cells) + r" \\")
+  for method, cells in summary_cells(rows, groups, methods):
+    texts = [_tex_escape(method)] + [rf"\textbf{{{t}}}" if best else t for t, best in
+                                     (("--" if t == "–" else t, b) for t, b in cells)]
+    out.append(" & ".join(texts) + r" \\")
   out += [r"\bottomrule", r"\end{tabular}"]
   return "\n".join(out) + "\n"

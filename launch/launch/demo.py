@@ -9,7 +9,8 @@
 3. nerfcast reconstructs from the harmonized views (NeRF-Casting + shading
    embedding) and, as a baseline, from the raw views with per-image appearance
    embeddings (NeRF-W style); it renders the test views.
-4. eval scores every method (and a nearest-training-view floor) and prints the table.
+4. eval scores every method (and a nearest-training-view floor), prints the table and
+   writes `report.html` (tables, image grid, PSNR-against-time plots in one file).
 
 Every step is resumable: rerunning the command skips what finished.
 """
@@ -55,6 +56,7 @@ def main(argv=None) -> None:
     train_scenes = {}
   train_scenes["raw + appearance emb."] = (scene_dir, "appearance_embedding")
 
+  plots = {}
   bindings = [f"TrainConfig.max_steps = {args.steps}", f"TrainConfig.batch_size = {args.batch_size}"]
   for label, (train_scene, variant) in train_scenes.items():
     key = variant if train_scene == scene_dir else f"{variant}_relit"
@@ -68,6 +70,7 @@ def main(argv=None) -> None:
     run_step(out, f"render_{key}", python_module("nerfcast.render_cli", "--run", run_dir, "--scene", scene_dir,
                                                  "--out", run_dir / "render"))
     methods[label] = run_dir / "render" / "test_preds"
+    plots[f"nerfcast {key}: test PSNR against training seconds and steps"] = run_dir / "psnr_vs_time.png"
 
   def nearest():
     from launch.baselines import nearest_view
@@ -84,6 +87,15 @@ def main(argv=None) -> None:
   code = eval_cli.main(args_eval)
   if code:
     raise SystemExit(code)
+  from eval import report as report_lib
+  from eval.cli import load_results
+  figures = [("test views: ground truth, each method and its |error|", out / "eval" / "grid.png"),
+             *plots.items()]
+  page = report_lib.write_report(out / "report.html", "demo: built-in shiny scene",
+                                 [load_results(out / "eval" / "results.json")],
+                                 [(c, f) for c, f in figures if Path(f).exists()],
+                                 notes=[f"methods: {', '.join(methods)}"])
+  print(f"report: {page}")
   print(f"demo finished in {time.time() - start:.0f} s; outputs in {out}")
 
 

@@ -5,7 +5,8 @@ A job is (scene, variant): train nerfcast with the variant's gin file on the sce
 render its test views, and score them with eval. Jobs are ordered by
 (scene, variant) and host i of n takes every job j with j % n == i, so any host
 split renders the same files; each step of a job is resumable (launch.steps).
-When every job has results, `combine` writes one table over all scenes.
+When every job has results, `combine` writes one table over all scenes and an HTML
+report (tables and every run's PSNR-against-time plot).
 
 Backends: `local` runs jobs one after another in subprocesses (2-core machines);
 `ray` submits each job as a Ray task (`pip install ray`; not installed here), with
@@ -64,10 +65,13 @@ def run_job(job: Job, out: Path, base_configs: list[str], bindings: list[str],
     train += ["--gin_bindings", *bindings]
   if image_set:
     train += ["--image_set", image_set]
-  run_step(job_dir, "train", train)
+  # Jobs of a sweep share JAX's persistent compilation cache: scenes of one size and
+  # variant compile the same train and render steps, so only the first job pays.
+  env = {"JAX_COMPILATION_CACHE_DIR": str((out / ".jax_cache").absolute())}
+  run_step(job_dir, "train", train, env=env)
   render_dir = job_dir / "render"
   run_step(job_dir, "render", python_module("nerfcast.render_cli", "--run", run_dir, "--scene", job.scene,
-                                            "--out", render_dir, "--turntable_frames", 0))
+                                            "--out", render_dir, "--turntable_frames", 0), env=env)
   results = job_dir / "eval" / "results.json"
   run_step(job_dir, "eval", python_module("eval.cli", "--scene", job.scene, "--pred",
                                           f"{job.variant}={render_dir / 'test_preds'}", "--out", job_dir / "eval"),
@@ -95,6 +99,11 @@ def combine(out: Path) -> Path | None:
     print(f"no finished jobs under {out}")
     return None
   eval_cli.main(["--combine", *map(str, scene_results), "--out", str(out / "tables")])
+  from eval import report as report_lib
+  plots = [(f"{p.parents[2].name} / {p.parents[1].name}: test PSNR against training seconds", p)
+           for p in sorted(out.glob("*/*/run/psnr_vs_time.png"))]
+  report_lib.write_report(out / "tables" / "report.html", f"sweep {out.name}",
+                          [eval_cli.load_results(r) for r in scene_results], plots)
   return out / "tables" / "table.md"
 
 

@@ -272,6 +272,7 @@ def main(argv=None) -> int:
   s.add_argument("--frames", type=int, default=None)
   s.add_argument("--image-size", type=int, default=None)
   s.add_argument("--per-device-batch", type=int, default=1)
+  s.add_argument("--remat", action="store_true", help="recompute UNet block activations in the backward pass")
   s.add_argument("--out", required=True, help="JSON report path")
   args = parser.parse_args(argv)
   try:
@@ -285,7 +286,7 @@ def main(argv=None) -> int:
       from relight import sizing
       report = sizing.size_in_subprocess(config=args.config, devices=args.devices, fsdp=args.fsdp,
                                          frames=args.frames, image_size=args.image_size,
-                                         per_device_batch=args.per_device_batch)
+                                         per_device_batch=args.per_device_batch, remat=args.remat)
       atomic_write_text(args.out, json.dumps(report, indent=1))
       print(sizing.summary(report))
   except InputError as err:

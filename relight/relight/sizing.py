@@ -19,6 +19,7 @@ FLOPs are those of the same math on a TPU/GPU, not of its fused kernels.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -42,13 +43,18 @@ def _bytes(mem, name):
 
 
 def unet_train_step(*, config: str = "paper", fsdp: int = 1, frames: int | None = None,
-                    image_size: int | None = None, per_device_batch: int = 1):
-  """(jitted sharded denoiser step, abstract args, facts) on all of this process's devices."""
+                    image_size: int | None = None, per_device_batch: int = 1, remat: bool = False):
+  """(jitted sharded denoiser step, abstract args, facts) on all of this process's devices.
+
+  remat: recompute each UNet block's activations in the backward pass (UNetConfig.remat).
+  """
   lib = train_lib.model_lib()
   preset = dict(PAPER if config == "paper" else TINY)
   frames = frames or preset["frames"]
   image_size = image_size or preset["image_size"]
   unet_cfg = lib.UNetConfig.paper() if config == "paper" else lib.UNetConfig()
+  if remat:
+    unet_cfg = dataclasses.replace(unet_cfg, remat=True)
   vae_cfg = lib.VAEConfig.paper() if config == "paper" else lib.VAEConfig()
   latent = image_size // vae_cfg.downsampling
   mesh = mesh_lib.make_mesh(None, fsdp)
@@ -85,10 +91,12 @@ def unet_train_step(*, config: str = "paper", fsdp: int = 1, frames: int | None 
 
 
 def size_step(*, config: str = "paper", fsdp: int = 1, frames: int | None = None,
-              image_size: int | None = None, per_device_batch: int = 1, compile: bool = True) -> dict:
+              image_size: int | None = None, per_device_batch: int = 1, remat: bool = False,
+              compile: bool = True) -> dict:
   """Sizing report of the denoiser train step on all of this process's devices."""
   step, args, report, _ = unet_train_step(config=config, fsdp=fsdp, frames=frames,
-                                          image_size=image_size, per_device_batch=per_device_batch)
+                                          image_size=image_size, per_device_batch=per_device_batch,
+                                          remat=remat)
   devices = report["devices"]
   t0 = time.perf_counter()
   lowered = step.lower(*args)
@@ -122,7 +130,8 @@ def summary(report: dict) -> str:
   gib = lambda b: f"{b / 2 ** 30:.2f} GiB"
   lines = [f"{report['config']} config: {report['unet_params'] / 1e6:.1f} M UNet params, "
            f"{report['frames']} frames at {report['image_size']} px (latents {report['latent_hw']}), "
-           f"batch {report['global_batch_scenes']} scenes on mesh {report['mesh']}, {report['compute_dtype']}"]
+           f"batch {report['global_batch_scenes']} scenes on mesh {report['mesh']}, {report['compute_dtype']}"
+           f"{', remat' if report['unet_config'].get('remat') else ''}"]
   if "flops_per_step" in report:
     m = report["per_device_memory"]
     lines.append(f"FLOPs/step {report['flops_per_step']:.3e} ({report['flops_per_device']:.3e} per device); "
@@ -136,7 +145,9 @@ def size_in_subprocess(*, devices: int, timeout: float = 3600, **kwargs) -> dict
   env = dict(os.environ, JAX_NUM_CPU_DEVICES=str(devices), JAX_PLATFORMS="cpu")
   argv = [sys.executable, "-m", "relight.sizing", "--json"]
   for k, v in kwargs.items():
-    if v is not None:
+    if isinstance(v, bool):  # store_true flags
+      argv += [f"--{k.replace('_', '-')}"] if v else []
+    elif v is not None:
       argv += [f"--{k.replace('_', '-')}", str(v)]
   proc = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=timeout)
   if proc.returncode:
@@ -151,10 +162,11 @@ def main(argv=None):
   p.add_argument("--frames", type=int, default=None)
   p.add_argument("--image-size", type=int, default=None)
   p.add_argument("--per-device-batch", type=int, default=1)
+  p.add_argument("--remat", action="store_true", help="recompute block activations in the backward pass")
   p.add_argument("--json", action="store_true", help="print the report as one JSON line")
   a = p.parse_args(argv)
   report = size_step(config=a.config, fsdp=a.fsdp, frames=a.frames, image_size=a.image_size,
-                     per_device_batch=a.per_device_batch)
+                     per_device_batch=a.per_device_batch, remat=a.remat)
   print(json.dumps(report) if a.json else summary(report))
 
 

@@ -45,3 +45,25 @@ def test_steps_resume_and_fail_cleanly(tmp_path):
   with pytest.raises(steps.StepFailed, match="exit code 3"):
     steps.run_step(tmp_path, "b", ["python3", "-c", "import sys; print('boom'); sys.exit(3)"])
   assert not (tmp_path / ".steps" / "b.done").exists()
+
+
+def test_combine_merges_jobs_into_one_table_and_report(tmp_path):
+  from eval import cli as eval_cli
+  proto = {"name": "full", "composite": False, "align": "none", "lpips": {"net": "alex"}}
+  values = {("chair", "full"): (30.0, 0.9, 0.1), ("chair", "no_reflections"): (28.0, 0.8, 0.2),
+            ("teapot", "full"): (25.0, 0.7, 0.3)}
+  for (scene, variant), v in values.items():
+    job = tmp_path / scene / variant
+    res = {"format": eval_cli.RESULTS_FORMAT, "version": eval_cli.RESULTS_VERSION,
+           "scene": {"name": scene, "material_class": "shiny"}, "protocol": proto,
+           "methods": {variant: {"mean": dict(zip(("psnr", "ssim", "lpips"), v))}}}
+    (job / "eval").mkdir(parents=True)
+    (job / "eval" / "results.json").write_text(json.dumps(res))
+    (job / "run").mkdir()
+    imageio.write_png(job / "run" / "psnr_vs_time.png", np.full((4, 4, 3), 0.5, np.float32))
+  table = sweep.combine(tmp_path)
+  text = table.read_text()
+  # Group mean over the two scenes for 'full' (27.5); no_reflections only on chair.
+  assert "| full | 27.50 |" in text and "| no_reflections | 28.00 |" in text
+  html = (tmp_path / "tables" / "report.html").read_text()
+  assert html.count("<img ") == 3 and "chair / no_reflections" in html and "27.50" in html

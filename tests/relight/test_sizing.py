@@ -42,3 +42,16 @@ def test_tiny_sizing_report_on_8_devices():
   ratio = more["flops_per_step_unpartitioned"] / report["flops_per_step_unpartitioned"]
   assert 3.0 < ratio < 5.0, ratio
   assert "FLOPs/step" in sizing.summary(report)
+
+
+def test_remat_option_recomputes_the_forward_pass():
+  # With remat the lowered step recomputes each block's forward pass in the backward
+  # pass: more FLOPs (between 1x and 2x of a forward pass more), same parameters.
+  plain = sizing.size_step(config="tiny", frames=2, image_size=32, compile=False)
+  remat = sizing.size_step(config="tiny", frames=2, image_size=32, compile=False, remat=True)
+  assert remat["unet_config"]["remat"] and not plain["unet_config"]["remat"]
+  assert remat["unet_params"] == plain["unet_params"]
+  ratio = remat["flops_per_step_unpartitioned"] / plain["flops_per_step_unpartitioned"]
+  # fwd + bwd ~ 3 forwards; recomputing the forward adds up to one more: ratio in (1, 4/3].
+  assert 1.05 < ratio < 1.4, ratio
+  assert "remat" in sizing.summary(remat)

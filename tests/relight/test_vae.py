@@ -84,3 +84,51 @@ def test_vae_loss_decreases_and_gradients_are_finite(images):
     history.append(float(stats["l1"]))
   assert np.mean(history[-5:]) < 0.7 * np.mean(history[:3]), history
   assert set(stats) == {"loss", "l1", "kl"}
+
+
+@pytest.fixture()
+def real_model_lib():
+  """The trainer's step functions must see the real VAE (other modules may have installed a stand-in)."""
+  from relight import train
+  saved = train._MODEL_LIB  # noqa: SLF001
+  train.set_model_lib(None)
+  yield
+  train.set_model_lib(saved)
+
+
+def test_vae_stage_lpips_term_is_evals_lpips(vae, images, real_model_lib):
+  # The trainer's VAE step with the optional LPIPS term: its "lpips" statistic is eval's
+  # LPIPS (public, chunked entry point) of the step's own reconstruction, and the loss is
+  # L1 + kl_weight * KL + weight * LPIPS. Gradients flow through the frozen AlexNet.
+  from eval import lpips as lpips_lib
+  from relight import train
+  graph, params, rest = train.split_params(vae)
+  tx = train.optimizer(1.0)
+  weight, kl_weight = 0.5, 1e-3
+  fns = train.StepFns(None, None, graph, rest, tx, None, None, 0.9, kl_weight, 0.1, jnp.float32,
+                      vae_lpips_weight=weight, vae_lpips_net="alex",
+                      vae_lpips_params=jax.tree.map(jnp.asarray, lpips_lib.load_params("alex")))
+  state = {"vae": train.init_part(params, tx), "step": jnp.zeros((), jnp.int32)}
+  batch = {"inputs": jnp.asarray(images[None, :2]), "targets": jnp.asarray(images[None, 2:])}
+  rng = jax.random.PRNGKey(3)
+  new_state, stats = jax.jit(fns.vae_step)(state, batch, rng, jnp.float32(1e-3))
+  recon, mean, logvar = nnx.merge(graph, params, rest)(jnp.asarray(images), rng)
+  expected_lpips = float(jnp.mean(lpips_lib.lpips((np.asarray(recon) + 1) / 2, (images + 1) / 2)))
+  assert expected_lpips > 0.01  # an untrained VAE's reconstruction is far off
+  np.testing.assert_allclose(float(stats["lpips"]), expected_lpips, rtol=1e-4)
+  l1 = float(jnp.mean(jnp.abs(recon - images)))
+  kl = float(jnp.mean(vae_lib.kl_to_standard_normal(mean, logvar)) / mean[0].size)
+  np.testing.assert_allclose(float(stats["loss"]), l1 + kl_weight * kl + weight * expected_lpips, rtol=1e-4)
+  assert np.isfinite(float(stats["grad_norm"])) and float(stats["grad_norm"]) > 0
+  # Off by default: no "lpips" statistic, a smaller loss.
+  plain = train.StepFns(None, None, graph, rest, tx, None, None, 0.9, kl_weight, 0.1, jnp.float32)
+  _, plain_stats = jax.jit(plain.vae_step)(state, batch, rng, jnp.float32(1e-3))
+  assert "lpips" not in plain_stats
+  np.testing.assert_allclose(float(plain_stats["loss"]), l1 + kl_weight * kl, rtol=1e-4)
+
+
+def test_vae_lpips_needs_large_enough_images(tmp_path, real_model_lib):
+  from relight import train
+  with pytest.raises(ValueError, match="image_size >= 16"):
+    train.train(tmp_path / "run", dataset=str(tmp_path), stages=[], vae_stage={"steps": 1},
+                image_size=8, vae_lpips_weight=0.1)

@@ -96,7 +96,7 @@ def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, compute_dtype=jnp.f
   return loss, {"mse": loss}
 
 
-def vae_loss(vae, images, rng, *, kl_weight, lpips_fn=None):
+def vae_loss(vae, images, rng, *, kl_weight, lpips_fn=None, lpips_weight=1.0):
   mean, logvar = vae.encode(images)
   z = mean + jnp.exp(0.5 * logvar) * jax.random.normal(rng, mean.shape)
   rec = jnp.mean((vae.decode(z) - images) ** 2)
