@@ -11,8 +11,9 @@ Rules (each one a gin knob of `SkipConfig`, on by default):
   scene counts as diffuse. A "shiny" scene is never measured.
 * Masks turn on the bounded object box (`bounded_box=True`) and the known
   background (the data composites images over `DataConfig.background`).
-* Inputs all lit alike (`Scene.lit_alike()`) need no per-image embeddings
-  (`appearance="none"`).
+* Inputs all lit alike (`Scene.lit_alike()`, or a fitted image set that is lit
+  like the reference by construction: `relit_gt`, datagen's ground-truth
+  relighting) need no per-image embeddings (`appearance="none"`).
 Only fields the model config has are changed; a rule that would change nothing
 is not logged as a skip.
 """
@@ -36,6 +37,11 @@ class SkipConfig:
   diffuse_peak_ratio: float = 3.0
   bounded_box_if_masks: bool = True
   no_embeddings_if_lit_alike: bool = True
+
+
+# extra_images sets rendered under the reference frame's lighting (docs/scene_format.md);
+# `relit_perturbed` is not one: its views carry simulated relighting errors on purpose.
+LIT_LIKE_REFERENCE_SETS = ("relit_gt",)
 
 
 def peak_ratio(images: np.ndarray, masks: np.ndarray | None) -> float:
@@ -88,7 +94,12 @@ def apply_skips(model_config, data, skip_config: SkipConfig | None = None):
   harmonized = "relight" in scene.provenance
   if harmonized:
     log.info("scene was harmonized by relight: per-image embeddings kept despite one illumination id")
-  if skip_config.no_embeddings_if_lit_alike and scene.lit_alike() and not harmonized:
+  image_set = getattr(getattr(data, "config", None), "image_set", None)
+  if skip_config.no_embeddings_if_lit_alike and image_set in LIT_LIKE_REFERENCE_SETS:
+    model_config = _replace(model_config, messages, "appearance", "none",
+                            f"training image set {image_set!r} is lit like the reference by construction: "
+                            "no per-image embeddings")
+  elif skip_config.no_embeddings_if_lit_alike and scene.lit_alike() and not harmonized:
     model_config = _replace(model_config, messages, "appearance", "none",
                             f"all training frames share illumination {scene.illumination_ids()[0]!r}: "
                             "no per-image embeddings")

@@ -98,6 +98,24 @@ def test_skips_follow_the_scene_and_are_logged(toy, tmp_path, caplog):
   assert not any("illumination" in m for m in messages)
 
 
+def test_ground_truth_relit_set_drops_embeddings(toy, tmp_path):
+  # Fitting the frames' relit_gt images (all under the reference lighting by construction):
+  # no per-image embeddings, although the frames' own images are lit differently.
+  import shutil
+  root = tmp_path / "with_sets"
+  shutil.copytree(toy, root)
+  scene = load_scene(root)
+  for f in scene.frames:
+    if f.split == "train":
+      f.extra_images = {"relit_gt": f.image, "relit_perturbed": f.image}
+  save_scene(scene)
+  cfg = NerfCastConfig(appearance="shading_embedding")
+  out, messages = skips.apply_skips(cfg, data_lib.SceneData(root, data_lib.DataConfig(image_set="relit_gt")))
+  assert out.appearance == "none" and any("'relit_gt'" in m for m in messages)
+  out, _ = skips.apply_skips(cfg, data_lib.SceneData(root, data_lib.DataConfig(image_set="relit_perturbed")))
+  assert out.appearance == "shading_embedding"
+
+
 def test_diffuse_measurement():
   rng = np.random.default_rng(0)
   diffuse = 0.4 + 0.1 * rng.random((2, 8, 8, 3)).astype(np.float32)
