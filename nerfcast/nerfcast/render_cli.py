@@ -67,7 +67,7 @@ def render_rays(render_chunk, model_state, rays: dict, mesh, chunk: int = 4096,
     m = piece["image_ids"].shape[0]
     if m < chunk:  # pad the last chunk so every call has one shape (one compilation)
       piece = {k: np.concatenate([v, np.repeat(v[-1:], chunk - m, 0)]) for k, v in piece.items()}
-    result = jax.device_get(render_chunk(model_state, sharding.shard_batch(piece, mesh)))
+    result = sharding.to_host(render_chunk(model_state, sharding.shard_full_batch(piece, mesh)))
     for k, v in result.items():
       outs.setdefault(k, []).append(np.asarray(v)[:m])
   return {k: np.concatenate(v).reshape(lead + v[0].shape[1:]) for k, v in outs.items()}

@@ -54,6 +54,35 @@ def shard_batch(local_batch: dict, mesh: Mesh) -> dict:
   return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in local_batch.items()}
 
 
+def _global_from_host(x, sharding: NamedSharding):
+  """One global array from a host value every process holds in full (multi-process safe)."""
+  if jax.dtypes.issubdtype(getattr(x, "dtype", None), jax.dtypes.prng_key):
+    impl = jax.random.key_impl(x)
+    return jax.random.wrap_key_data(_global_from_host(jax.random.key_data(x), sharding), impl=impl)
+  x = np.asarray(x)
+  return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
+
+
 def replicate(tree, mesh: Mesh):
-  """Places a pytree of arrays replicated on every device of the mesh."""
-  return jax.device_put(tree, replicated(mesh))
+  """Places a pytree of arrays replicated on every device of the mesh.
+
+  With several processes, device_put cannot target devices of other hosts: every process
+  holds the same values, so each builds its own replicas of one global array."""
+  sharding = replicated(mesh)
+  if jax.process_count() == 1:
+    return jax.device_put(tree, sharding)
+  return jax.tree.map(lambda x: _global_from_host(x, sharding), tree)
+
+
+def shard_full_batch(batch: dict, mesh: Mesh) -> dict:
+  """A batch every process holds in full (e.g. render rays) -> global arrays over 'data'."""
+  sharding = batch_sharding(mesh)
+  return {k: _global_from_host(v, sharding) for k, v in batch.items()}
+
+
+def to_host(tree):
+  """Global arrays -> numpy on every process (gathered across processes if sharded)."""
+  if jax.process_count() == 1:
+    return jax.device_get(tree)
+  from jax.experimental import multihost_utils
+  return multihost_utils.process_allgather(tree, tiled=True)

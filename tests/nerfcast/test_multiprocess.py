@@ -31,9 +31,16 @@ def free_port() -> int:
     return s.getsockname()[1]
 
 
-def restore_raw(run):
+def restore_raw(run, like=None):
+  """A run's step-STEPS checkpoint on this process's first device (`like`: a tree giving the
+  structure, needed for a checkpoint written by processes with other devices)."""
+  target = None
+  if like is not None:
+    one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=one), like)
   with ocp.CheckpointManager((Path(run) / "checkpoints").absolute()) as mgr:
-    r = mgr.restore(STEPS, args=ocp.args.Composite(state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()))
+    r = mgr.restore(STEPS, args=ocp.args.Composite(state=ocp.args.StandardRestore(target),
+                                                   meta=ocp.args.JsonRestore()))
   return r["state"], r["meta"]
 
 
@@ -64,7 +71,7 @@ def test_two_processes_match_one_device(tmp_path):
   info = json.loads((multi / "run_info.json").read_text())
   assert info["processes"] == 2 and len(info["devices"]) == 8  # one mesh over both hosts' devices
   state_1, meta_1 = restore_raw(one)
-  state_m, meta_m = restore_raw(multi)
+  state_m, meta_m = restore_raw(multi, like=state_1)
   assert meta_1["step"] == meta_m["step"] == STEPS and meta_1["data"] == meta_m["data"]
   leaves_1, leaves_m = jax.tree.leaves(state_1), jax.tree.leaves(state_m)
   assert len(leaves_1) == len(leaves_m) > 0
