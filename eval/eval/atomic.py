@@ -10,6 +10,12 @@ import tempfile
 from pathlib import Path
 
 
+def _umask() -> int:
+  mask = os.umask(0)
+  os.umask(mask)
+  return mask
+
+
 @contextlib.contextmanager
 def atomic_path(path):
   """Yields a temporary path beside `path`; renames it onto `path` on success.
@@ -22,6 +28,8 @@ def atomic_path(path):
   fd, tmp = tempfile.mkstemp(
       prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
   os.close(fd)
+  # mkstemp makes the file owner-only (0600); outputs get the usual umask mode instead.
+  os.chmod(tmp, 0o666 & ~_umask())
   try:
     yield Path(tmp)
     os.replace(tmp, path)

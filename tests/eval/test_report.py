@@ -84,3 +84,14 @@ def test_report_bad_figure_names_the_file_and_writes_nothing(tmp_path, capsys):
   assert "f.txt" in capsys.readouterr().err and not out.exists()
   assert report.main(["--results", str(tmp_path / "none.json"), "--out", str(out)]) == 2
   assert not out.exists()
+
+
+def test_written_files_get_the_umask_mode_not_owner_only(tmp_path):
+  import os
+  from eval.atomic import atomic_write_text
+  mask = os.umask(0o022)
+  try:
+    atomic_write_text(tmp_path / "a.txt", "x")
+  finally:
+    os.umask(mask)
+  assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
