@@ -24,10 +24,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def scores(pred: np.ndarray, gt: np.ndarray) -> dict:
-  from eval import lpips as lpips_lib
   from eval import metrics
-  return {"psnr": float(np.mean(metrics.psnr(pred, gt))), "ssim": float(np.mean(metrics.ssim(pred, gt))),
-          "lpips": float(np.mean(lpips_lib.lpips(pred, gt))) if min(gt.shape[1:3]) >= 16 else float("nan")}
+  per_image = metrics.image_metrics(pred, gt, lpips=min(gt.shape[1:3]) >= 16)
+  return {k: float(np.mean(per_image.get(k, np.nan))) for k in ("psnr", "ssim", "lpips")}
 
 
 def main(argv=None) -> int:

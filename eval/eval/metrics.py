@@ -186,3 +186,18 @@ def _check_filter_fits(x, config):
     raise ValueError(
         f"image {x.shape[1]}x{x.shape[2]} is smaller than the {config.ssim_filter_size}-tap "
         "SSIM filter")
+
+
+def image_metrics(pred, gt, *, lpips: bool = True) -> dict:
+  """Per-image PSNR, SSIM (and LPIPS-alex) of [B, H, W, 3] in [0, 1] (clipped to it first).
+
+  Returns {"psnr", "ssim"(, "lpips")}: numpy [B]. The one place stages score images outside
+  eval's CLI (nerfcast's periodic test views, the relight quality bench).
+  """
+  import numpy as np
+  from eval import lpips as lpips_lib  # lazily: it loads network weights
+  pred, gt = np.clip(pred, 0, 1).astype(np.float32), np.clip(gt, 0, 1).astype(np.float32)
+  out = {"psnr": np.asarray(psnr(pred, gt)), "ssim": np.asarray(ssim(pred, gt))}
+  if lpips:
+    out["lpips"] = np.asarray(lpips_lib.lpips(pred, gt))
+  return out

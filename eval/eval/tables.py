@@ -10,6 +10,7 @@ Tables built from results of different protocols are refused: those numbers do n
 import csv
 import io
 import json
+from html import escape
 
 import numpy as np
 
@@ -93,8 +94,10 @@ def _mean_row(rows, group, method):
                and r["scene"] == MEAN), None)
 
 
-def summary_cells(rows: list[dict], groups, methods) -> list[tuple[str, list[tuple[str, bool]]]]:
-  """Paper-layout cells: per method, (text, is best in its group) for each group x metric."""
+def summary_cells(rows: list[dict], groups, methods,
+                  missing: str = "–") -> list[tuple[str, list[tuple[str, bool]]]]:
+  """Paper-layout cells: per method, (text, is best in its group) for each group x metric;
+  `missing` is the text of a method without results in a group."""
   means = {g: [r for r in rows if r["group"] == g and r["scene"] == MEAN] for g in groups}
   out = []
   for method in methods:
@@ -103,7 +106,8 @@ def summary_cells(rows: list[dict], groups, methods) -> list[tuple[str, list[tup
       row = _mean_row(rows, g, method)
       for key, _, arrow, fmt in METRICS:
         value = None if row is None else row[key]
-        cells.append((_fmt(value, fmt), value is not None and value == _best(means[g], key, arrow)))
+        cells.append((missing if value is None else fmt.format(value),
+                      value is not None and value == _best(means[g], key, arrow)))
     out.append((method, cells))
   return out
 
@@ -130,7 +134,6 @@ def markdown(results: list[dict]) -> str:
 
 def html(results: list[dict]) -> str:
   """The paper-layout summary and the per-scene rows as HTML tables (best values bold)."""
-  from html import escape
   protocol = protocol_of(results)
   rows = scene_rows(results)
   groups, methods = groups_of(rows), methods_of(rows)
@@ -191,9 +194,8 @@ def latex(results: list[dict]) -> str:
   out.append(" & ".join(["Method"] + [f"{name}{arrows[arrow]}" for _ in groups
                                       for _, name, arrow, _ in METRICS]) + r" \\")
   out.append(r"\midrule")
-  for method, cells in summary_cells(rows, groups, methods):
-    texts = [_tex_escape(method)] + [rf"\textbf{{{t}}}" if best else t for t, best in
-                                     (("--" if t == "–" else t, b) for t, b in cells)]
+  for method, cells in summary_cells(rows, groups, methods, missing="--"):
+    texts = [_tex_escape(method)] + [rf"\textbf{{{t}}}" if best else t for t, best in cells]
     out.append(" & ".join(texts) + r" \\")
   out += [r"\bottomrule", r"\end{tabular}"]
   return "\n".join(out) + "\n"

@@ -88,11 +88,10 @@ def main(argv=None) -> None:
   if code:
     raise SystemExit(code)
   from eval import report as report_lib
-  from eval.cli import load_results
   figures = [("test views: ground truth, each method and its |error|", out / "eval" / "grid.png"),
              *plots.items()]
   page = report_lib.write_report(out / "report.html", "demo: built-in shiny scene",
-                                 [load_results(out / "eval" / "results.json")],
+                                 [eval_cli.load_results(out / "eval" / "results.json")],
                                  [(c, f) for c, f in figures if Path(f).exists()],
                                  notes=[f"methods: {', '.join(methods)}"])
   print(f"report: {page}")

@@ -94,7 +94,7 @@ def apply_skips(model_config, data, skip_config: SkipConfig | None = None):
   harmonized = "relight" in scene.provenance
   if harmonized:
     log.info("scene was harmonized by relight: per-image embeddings kept despite one illumination id")
-  image_set = getattr(getattr(data, "config", None), "image_set", None)
+  image_set = data.config.image_set
   if skip_config.no_embeddings_if_lit_alike and image_set in LIT_LIKE_REFERENCE_SETS:
     model_config = _replace(model_config, messages, "appearance", "none",
                             f"training image set {image_set!r} is lit like the reference by construction: "

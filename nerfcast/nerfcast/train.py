@@ -46,6 +46,7 @@ from flax import nnx
 from tqdm import tqdm
 
 from eval.atomic import atomic_path, atomic_write_text
+from eval import metrics as eval_metrics
 from eval.errors import InputError
 from nerfcast import data as data_lib
 from nerfcast import render_cli
@@ -149,17 +150,6 @@ def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
 
 def mse_to_psnr(mse):
   return -10.0 * jnp.log10(mse) if isinstance(mse, jax.Array) else -10.0 * math.log10(max(float(mse), 1e-12))
-
-
-def image_metrics(pred: np.ndarray, gt: np.ndarray, *, lpips: bool) -> dict:
-  """Per-image PSNR/SSIM(/LPIPS-alex) of [B, H, W, 3] in [0, 1] through eval's metrics."""
-  pred, gt = np.clip(pred, 0, 1).astype(np.float32), np.clip(gt, 0, 1).astype(np.float32)
-  from eval import lpips as lpips_lib
-  from eval import metrics
-  out = {"psnr": np.asarray(metrics.psnr(pred, gt)), "ssim": np.asarray(metrics.ssim(pred, gt))}
-  if lpips:
-    out["lpips"] = np.asarray(lpips_lib.lpips(pred, gt))
-  return out
 
 
 def fit_to_scene(model_config, data: data_lib.SceneData):
@@ -269,7 +259,7 @@ class Trainer:
     idx = np.arange(len(test.names)) if views is None else np.asarray(views)
     pred = self.render_test(idx)["rgb"]
     space = self.data.config.color_space
-    per_image = image_metrics(render_cli.to_display(pred, space), render_cli.to_display(test.rgb[idx], space), lpips=lpips)
+    per_image = eval_metrics.image_metrics(render_cli.to_display(pred, space), render_cli.to_display(test.rgb[idx], space), lpips=lpips)
     return {k: float(np.mean(v)) for k, v in per_image.items()}
 
   # ------------------------------------------------------------------ checkpoints

@@ -398,6 +398,7 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
   vae_stage = as_stage(dict({"frames": 1, "steps": 0, "lr": 1e-4}, **(vae_stage or {})))
   plan = Plan((vae_stage,) + tuple(as_stage(s) for s in stages))
   dtype = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}[compute_dtype]
+  lpips_params = None  # frozen LPIPS weights of the VAE stage's perceptual term, if on
   if vae_lpips_weight and vae_stage.steps:
     min_side = {"alex": 16, "vgg": 32}.get(vae_lpips_net)
     if min_side is None:
@@ -405,6 +406,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
     if image_size < min_side:
       raise ValueError(f"train.vae_lpips_weight needs image_size >= {min_side} for LPIPS-{vae_lpips_net}, "
                        f"got {image_size}")
+    from eval import lpips as lpips_lib
+    lpips_params = jax.tree.map(jnp.asarray, lpips_lib.load_params(vae_lpips_net))
 
   mesh = mesh_lib.make_mesh(num_devices, fsdp)
   if batch_size % mesh_lib.batch_parallelism(mesh):
@@ -427,10 +430,6 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
   state = {"vae": init_part(vae_params, vae_tx), "unet": init_part(unet_params, unet_tx),
            "step": jnp.zeros((), jnp.int32)}
   shardings = mesh_lib.state_shardings(mesh, state)
-  lpips_params = None
-  if vae_lpips_weight and vae_stage.steps:
-    from eval import lpips as lpips_lib
-    lpips_params = jax.tree.map(jnp.asarray, lpips_lib.load_params(vae_lpips_net))
   fns = StepFns(unet_graph, unet_rest, vae_graph, vae_rest, vae_tx, unet_tx,
                 lib.NoiseSchedule(), ema_decay, kl_weight, drop_prob, dtype,
                 vae_lpips_weight=float(vae_lpips_weight), vae_lpips_net=vae_lpips_net,
