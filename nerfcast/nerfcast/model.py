@@ -32,7 +32,9 @@ Pipeline of one batch of rays (see docs/nerfcast_model.md for the figure):
    Secondary samples: `num_secondary_samples` stratified in the same spacing
    as primary rays, from secondary_near to secondary_far (box: to the box
    exit); density and bottleneck come from the final field (density and the
-   origin x stop-gradient unless `secondary_geometry_grad`); the rendered
+   origin x stop-gradient unless `secondary_geometry_grad`; the bottlenecks
+   stop-gradient unless `secondary_feature_grad`, which then spares the
+   backward pass through the grid at every secondary sample); the rendered
    bottlenecks and accumulations are averaged over K and decoded, with the
    encoding of d' and the roughness, into the reflected colour.
 5. Colour: specular = beta * reflected + (1 - beta) * view-dependent MLP
@@ -125,6 +127,12 @@ class NerfCastConfig:
   # primary termination point): geometry is learned from the primary rays only,
   # so the reflected branch cannot grow floaters along secondary rays.
   secondary_geometry_grad: bool = False
+  # Whether the reflected colour's loss also trains the grid features read along
+  # the secondary rays (the paper is silent). Off, the field learns its features
+  # from primary rays only and the reflection decoder reads them; the step then
+  # skips the grid's backward pass at the K x num_secondary_samples points, most
+  # of cone casting's cost on CPU (cpu_small.gin turns it off; see docs/nerfcast.md).
+  secondary_feature_grad: bool = True
   # Initial blend beta = sigmoid(blend_bias): the view-dependent branch
   # dominates at first, while the cone features are still garbage.
   blend_bias: float = -2.
@@ -436,6 +444,8 @@ class NerfCastModel(nnx.Module):
                                     c.multisample_radius_scale, c.multisample_std_scale)
     gx, gs = self._grid_inputs(means, stds)
     raw, b = self.field(gx, gs, cd)
+    if not c.secondary_feature_grad:
+      b = jax.lax.stop_gradient(b)
     if not c.secondary_geometry_grad:
       raw = jax.lax.stop_gradient(raw)
     density = self._density(raw, jnp.mean(means, -2))

@@ -2,16 +2,20 @@
 
 * A perfect-mirror sphere under one known studio map (datagen "mirror_sphere",
   32x32, all frames lit alike) is fit by the full model to a stated test PSNR.
-* On the shiny demo scene (its ground-truth relit images, so every view is lit
-  like the reference), cone casting reaches a higher test PSNR than the
-  no-reflection baseline after the same number of steps; both runs' times are
-  printed (equal steps, not equal seconds: the machine is shared, so seconds are
-  noisy). Measured after the normal-head stop-gradient fix: 21.75 dB (101 s)
-  vs 21.02 dB (23 s); before it 12.49 vs 18.15 dB.
+* On the shiny demo scene (its ground-truth relit images: every view lit like
+  the reference, so no per-image embeddings), cone casting reaches a higher test
+  PSNR than the no-reflection baseline in the same time: the baseline gets as
+  many steps as fit in the full model's seconds (compilation included for both,
+  its step time measured on this machine right after the full run, plus a tenth),
+  and its best PSNR at any of several points along that run must stay below the
+  full model's. Measured (cheap cone: 4 secondary samples, no grid backward along
+  secondary rays): 23.44 dB after 250 steps in 58 s vs at best 22.38 dB in 278
+  steps and 52 s (before the 1.1 margin). The old cone (8 samples, feature
+  gradients) cost 3x the baseline's step (368 vs 121 ms) and was behind after
+  60 s (22.95 vs 23.31 dB, both on a constant-ish schedule).
 Both need the real model (nerfcast.model) and datagen (mitsuba); without them
 they skip, saying which is missing.
 """
-import dataclasses
 import os
 import time
 
@@ -22,13 +26,14 @@ from nerfcast import data as data_lib
 from nerfcast import train as train_lib
 
 # The stated target of the mirror-sphere fit (test-view PSNR, sRGB, through eval.metrics).
-# Measured at this config (32 px, 200 steps of 512 rays): 23.21 dB, SSIM 0.762 after the
-# normal-head stop-gradient fix (15.52 dB before it). The fit must also beat the trivial
+# Measured at this config (32 px, 200 steps of 512 rays): 23.14 dB, SSIM 0.753 in 46 s with the
+# cheap cone (23.21 dB with the old 8-sample one; 15.52 dB before the normal-head stop-gradient fix). The fit must also beat the trivial
 # prediction (the known background everywhere) by MIRROR_MARGIN_DB, computed from the ground truth.
 MIRROR_TARGET_PSNR = 18.0
 MIRROR_MARGIN_DB = 3.0
 MIRROR_STEPS = 200
-SHINY_STEPS = 150
+SHINY_STEPS = 250
+PROBE_STEPS = 12
 BATCH = 512
 SIZE = 32
 
@@ -44,20 +49,34 @@ def _need_real_stack():
 def _small(**changes):
   from nerfcast.model import NerfCastConfig
   return NerfCastConfig(num_samples=(16, 16, 8), num_multisamples=1, secondary_num_multisamples=1,
-                        num_secondary_samples=8, **changes)
+                        num_secondary_samples=4, secondary_feature_grad=False, **changes)
+
+
+def _trainer(scene, model_config, steps, image_set=None):
+  config = train_lib.TrainConfig(max_steps=steps, batch_size=BATCH, num_devices=1, lr_warmup_steps=20,
+                                 lr_init=1e-2, lr_final=1e-3)
+  return train_lib.Trainer(scene, train_config=config, model_config=model_config,
+                           data_config=data_lib.DataConfig(image_set=image_set))
+
+
+def _train(trainer, steps, eval_every=None):
+  """Trains `steps` steps -> (seconds, first-step seconds, [(step, test PSNR)] every `eval_every`).
+  Seconds count training only (compilation included), not the evaluations."""
+  seconds, first, curve = 0.0, None, []
+  for k in range(1, steps + 1):
+    start = time.perf_counter()
+    loss = float(trainer.train_step()["loss"])
+    seconds += time.perf_counter() - start
+    first = seconds if first is None else first
+    if eval_every and (k % eval_every == 0 or k == steps):
+      curve.append((k, trainer.evaluate()["psnr"]))
+  assert np.isfinite(loss)
+  return seconds, first, curve
 
 
 def _fit(scene, model_config, steps, image_set=None):
-  config = train_lib.TrainConfig(max_steps=steps, batch_size=BATCH, num_devices=1, lr_warmup_steps=20,
-                                 lr_init=1e-2, lr_final=1e-3)
-  trainer = train_lib.Trainer(scene, train_config=config, model_config=model_config,
-                              data_config=data_lib.DataConfig(image_set=image_set))
-  start = time.perf_counter()
-  for _ in range(steps):
-    stats = trainer.train_step()
-  loss = float(stats["loss"])
-  seconds = time.perf_counter() - start
-  assert np.isfinite(loss)
+  trainer = _trainer(scene, model_config, steps, image_set)
+  seconds, _, _ = _train(trainer, steps)
   return trainer.evaluate(), seconds, trainer
 
 
@@ -90,10 +109,24 @@ def test_mirror_sphere_reaches_the_stated_psnr(mirror_scene):
   assert metrics["psnr"] >= trivial + MIRROR_MARGIN_DB
 
 
-def test_cone_casting_beats_no_reflections_on_a_shiny_scene(shiny_scene):
-  full, t_full, _ = _fit(shiny_scene, _small(appearance="none"), SHINY_STEPS, image_set="relit_gt")
-  base, t_base, _ = _fit(shiny_scene, _small(appearance="none", reflections=False, cast_reflections=False),
-                         SHINY_STEPS, image_set="relit_gt")
-  print(f"shiny demo {SIZE}x{SIZE}, {SHINY_STEPS} steps: cone casting {full['psnr']:.2f} dB in {t_full:.0f} s, "
-        f"no reflections {base['psnr']:.2f} dB in {t_base:.0f} s")
-  assert full["psnr"] > base["psnr"]
+def test_cone_casting_beats_no_reflections_in_the_same_time(shiny_scene):
+  full_config = _small(appearance="none")
+  base_config = _small(appearance="none", reflections=False, cast_reflections=False)
+  full = _trainer(shiny_scene, full_config, SHINY_STEPS, "relit_gt")
+  full_seconds, _, _ = _train(full, SHINY_STEPS)
+  full_psnr = full.evaluate()["psnr"]
+  # The baseline's step time on this machine now: a short probe (its own compilation, then steps).
+  probe = _trainer(shiny_scene, base_config, 10 * SHINY_STEPS, "relit_gt")
+  probe_seconds, base_first, _ = _train(probe, PROBE_STEPS)
+  base_step = (probe_seconds - base_first) / (PROBE_STEPS - 1)
+  # A tenth more than the full model's time, so timing noise cannot shortchange the baseline.
+  base_steps = 1 + int((1.1 * full_seconds - base_first) / base_step)
+  assert base_steps > SHINY_STEPS, "the baseline's steps are not cheaper: nothing to compare in time"
+  base = _trainer(shiny_scene, base_config, base_steps, "relit_gt")  # its schedule anneals over its budget
+  base_seconds, _, curve = _train(base, base_steps, eval_every=max(1, base_steps // 4))
+  best_step, best_psnr = max(curve, key=lambda c: c[1])
+  print(f"shiny demo {SIZE}x{SIZE}, relit_gt: cone casting {full_psnr:.2f} dB after {SHINY_STEPS} steps in "
+        f"{full_seconds:.0f} s; no reflections {base_steps} steps in {base_seconds:.0f} s, PSNR along the way "
+        + ", ".join(f"{p:.2f} (step {k})" for k, p in curve))
+  assert base_seconds >= 0.9 * full_seconds  # the baseline did get (about) the same time
+  assert full_psnr > best_psnr, f"no reflections reached {best_psnr:.2f} dB at step {best_step}"

@@ -43,6 +43,28 @@ def test_forward_and_grad_shapes_finite_nonzero():
   assert bool(jnp.all(jnp.any(g['shading_codes'] != 0, -1)))
 
 
+def test_secondary_feature_grad_only_changes_the_grid_gradient():
+  """secondary_feature_grad=False: the same forward pass and the same gradient everywhere except
+  the final field (its grid and MLP no longer learn through the secondary samples)."""
+  rays, batch = tiny.orbit_rays(), tiny.target_batch()
+  key = jax.random.PRNGKey(0)
+  grads = {}
+  for on in (True, False):
+    _, state, step = tiny.train_step(tiny.config(**tiny.BOX, secondary_feature_grad=on))
+    loss, _, out, g = step(state, rays, batch, key)
+    grads[on] = (float(loss), np.asarray(out['rgb']), nnx.to_pure_dict(g))
+  assert grads[True][0] == grads[False][0]
+  np.testing.assert_array_equal(grads[True][1], grads[False][1])
+  g_on, g_off = grads[True][2], grads[False][2]
+  np.testing.assert_allclose(g_on['reflection_mlp']['out']['kernel'], g_off['reflection_mlp']['out']['kernel'],
+                             rtol=1e-5, atol=1e-8)
+  table_on, table_off = np.asarray(g_on['field']['grid']['tables']), np.asarray(g_off['field']['grid']['tables'])
+  assert tiny.all_finite(g_off)
+  # Entries reached only by secondary samples get gradient with it on, none with it off.
+  assert np.count_nonzero(table_on) > np.count_nonzero(table_off) > 0
+  assert not np.allclose(table_on, table_off)
+
+
 def test_reference_embedding_for_novel_views():
   _, state, step = tiny.train_step(MAIN)
   rays, batch = tiny.orbit_rays(), tiny.target_batch()
