@@ -10,7 +10,9 @@
   and its best PSNR at any of several points along that run must stay below the
   full model's. Measured (cheap cone: 4 secondary samples, no grid backward along
   secondary rays): 23.44 dB after 250 steps in 58 s vs at best 22.38 dB in 278
-  steps and 52 s (before the 1.1 margin). The old cone (8 samples, feature
+  steps and 52 s (before the 1.1 margin). The win needs the full model's schedule
+  to run its course: at 180 steps (43 s) it was still behind, 22.28 vs 22.52 dB
+  (baseline 301 steps). The old cone (8 samples, feature
   gradients) cost 3x the baseline's step (368 vs 121 ms) and was behind after
   60 s (22.95 vs 23.31 dB, both on a constant-ish schedule).
 Both need the real model (nerfcast.model) and datagen (mitsuba); without them
