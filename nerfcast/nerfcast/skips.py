@@ -95,14 +95,13 @@ def apply_skips(model_config, data, skip_config: SkipConfig | None = None):
   if harmonized:
     log.info("scene was harmonized by relight: per-image embeddings kept despite one illumination id")
   image_set = data.config.image_set
-  if skip_config.no_embeddings_if_lit_alike and image_set in LIT_LIKE_REFERENCE_SETS:
-    model_config = _replace(model_config, messages, "appearance", "none",
-                            f"training image set {image_set!r} is lit like the reference by construction: "
-                            "no per-image embeddings")
-  elif skip_config.no_embeddings_if_lit_alike and scene.lit_alike() and not harmonized:
-    model_config = _replace(model_config, messages, "appearance", "none",
-                            f"all training frames share illumination {scene.illumination_ids()[0]!r}: "
-                            "no per-image embeddings")
+  lit_alike = None  # why the fitted images are lit alike, if they are
+  if image_set in LIT_LIKE_REFERENCE_SETS:
+    lit_alike = f"training image set {image_set!r} is lit like the reference by construction"
+  elif scene.lit_alike() and not harmonized:
+    lit_alike = f"all training frames share illumination {scene.illumination_ids()[0]!r}"
+  if skip_config.no_embeddings_if_lit_alike and lit_alike:
+    model_config = _replace(model_config, messages, "appearance", "none", f"{lit_alike}: no per-image embeddings")
   for m in messages:
     log.warning("skip: %s", m)
   return model_config, messages

@@ -29,8 +29,9 @@ from nerfcast import train as train_lib
 
 # The stated target of the mirror-sphere fit (test-view PSNR, sRGB, through eval.metrics).
 # Measured at this config (32 px, 200 steps of 512 rays): 23.14 dB, SSIM 0.753 in 46 s with the
-# cheap cone (23.21 dB with the old 8-sample one; 15.52 dB before the normal-head stop-gradient fix). The fit must also beat the trivial
-# prediction (the known background everywhere) by MIRROR_MARGIN_DB, computed from the ground truth.
+# cheap cone (23.21 dB with the old 8-sample one; 15.52 dB before the normal-head stop-gradient
+# fix). The fit must also beat the trivial prediction (the known background everywhere) by
+# MIRROR_MARGIN_DB, computed from the ground truth.
 MIRROR_TARGET_PSNR = 18.0
 MIRROR_MARGIN_DB = 3.0
 MIRROR_STEPS = 200
