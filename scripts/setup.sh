@@ -20,8 +20,16 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   pipq() { .venv/bin/python -m pip install -q "$@" 2>&1 | grep -v '^WARNING: Location' || true; }
   pipq -c requirements/constraints.txt -r requirements/base.txt -r requirements/datagen.txt
   pipq --no-deps -r requirements/lpips.txt
-  pipq --no-deps -e eval -e nerfcast -e relight -e datagen -e launch
-  .venv/bin/python -c "import jax, flax, optax, orbax.checkpoint, gin, OpenImageIO, mitsuba, eval, nerfcast, relight, datagen, launch" \
+  # "compat" editables put each member's folder on sys.path (a .pth entry). The default
+  # finder-based ones lose to the repo root's same-named member folders whenever the
+  # current directory is the root (`python -m launch.demo`): `import datagen` then
+  # gives an empty namespace package instead of datagen/datagen.
+  pipq --no-deps --config-settings editable_mode=compat -e eval -e nerfcast -e relight -e datagen -e launch
+  # Run from the repo root, as the README's commands are: every member must import as
+  # its real package (a __file__), not as a namespace made of the root's folder.
+  .venv/bin/python -c "import jax, flax, optax, orbax.checkpoint, gin, OpenImageIO, mitsuba, eval, nerfcast, relight, datagen, launch
+bad = [m.__name__ for m in (eval, nerfcast, relight, datagen, launch) if getattr(m, '__file__', None) is None]
+assert not bad, f'members import as namespace packages: {bad}'" \
     || { echo "setup: import check failed" >&2; exit 1; }
   echo "$want" > "$stamp"
 fi
