@@ -1,18 +1,28 @@
-"""Relighting quality on a datagen scene: relit training views against their ground truth.
+"""Relighting quality on the fixed held-out set, beside the baselines the model must beat.
 
-  python bench/bench_relight_quality.py --checkpoint relight/checkpoints/tiny [--checkpoint OTHER] \
-      [--scene DIR | --size 64] [--steps 20] [--out runs/bench_relight_quality]
+  python bench/bench_relight_quality.py --checkpoint relight/checkpoints/cpu64 \
+      [--heldout DIR] [--group-sizes 1 2 4 8] [--steps 1 4 20] [--guidance 1 2] \
+      [--out runs/bench_relight_quality] [--quick]
 
-Renders datagen's built-in shiny scene (unless --scene is given; it must carry the
-`relit_gt` extra images), relights its training views with each checkpoint through
-`relight.cli relight`, and scores the relit non-reference views against `relit_gt`
-(the same views rendered under the reference lighting) with eval's PSNR/SSIM/LPIPS,
-next to the baseline of no relighting at all (the raw inputs against `relit_gt`),
-with the seconds each relighting took.
+The held-out set (unless --heldout names one) is rendered once by datagen from
+gin_configs/datagen/heldout_relight.gin into OUT/heldout: 4 procedural objects of a
+seed no training set uses, each also as its mirror copy (4 standard + 4 shiny scenes),
+lit by held-out maps (bench/data/heldout_lights) and fresh procedural draws, 9 training
+views each with relit_gt, 64 px. Every non-reference training view is relit (the
+reference is an input, not a result) and scored against relit_gt with eval's
+PSNR/SSIM/LPIPS at the model's resolution, next to
+  * identity: the raw inputs (no relighting),
+  * colour transfer: each view's foreground matched in per-channel mean/std to the
+    reference's foreground (relight.baselines.color_transfer),
+  * the VAE ceiling: relit_gt through the model's VAE and back,
+and the model relighting groups of N = 1, 2, 4, 8 views jointly (each group is the
+reference plus N views; parameters do not depend on N), then the sampler steps and
+guidance scales at the largest N with their seconds (error against run time).
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -21,48 +31,163 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+HELDOUT_GIN = ROOT / "gin_configs" / "datagen" / "heldout_relight.gin"
+HELDOUT_LIGHTS = ROOT / "bench" / "data" / "heldout_lights"
 
 
-def scores(pred: np.ndarray, gt: np.ndarray) -> dict:
+def render_heldout(out: Path) -> Path:
+  """The held-out dataset folder (rendered once; datagen resumes a partial one)."""
+  if (out / "manifest.json").exists():
+    return out
+  os.environ.setdefault("DRJIT_LIBLLVM_PATH", "/usr/lib/x86_64-linux-gnu/libLLVM-19.so")
+  from datagen import cli as datagen_cli
+  lights = f'SceneConfig.lights = ("studio", "overcast", "low_key", "sunsky", "{HELDOUT_LIGHTS}")'
+  code = datagen_cli.main(["dataset", "--gin_file", str(HELDOUT_GIN), "--gin_param", lights, "--out", str(out)])
+  if code:
+    raise SystemExit(f"bench: rendering the held-out set into {out} failed")
+  return out
+
+
+def load_heldout(dataset: Path, image_size: int) -> list[dict]:
+  """Per scene: inputs, targets [V, S, S, 3] in [-1, 1], masks [V, S, S], cameras, reference, class."""
+  from eval.scene import load_scene, load_split
+  from relight import data as data_lib
+  scenes = []
+  for path in data_lib.dataset_scene_paths(dataset):
+    arrays = data_lib.load_scene_arrays(path, image_size)
+    scene = load_scene(path, check_files=False)
+    masks = load_split(scene, "train", color_space="srgb").masks
+    scenes.append({"name": path.name, "class": scene.material_class, "inputs": arrays.inputs,
+                   "targets": arrays.targets, "c2w": arrays.camera_to_world, "K": arrays.intrinsics,
+                   "ref": arrays.reference_index,
+                   "masks": data_lib.box_downsample(masks[..., None], image_size)[..., 0]})
+  return scenes
+
+
+def to_unit(x):
+  return np.clip((np.asarray(x, np.float64) + 1.0) / 2.0, 0.0, 1.0)
+
+
+def score(preds: list[np.ndarray], scenes: list[dict]) -> dict:
+  """Mean metrics over every non-reference view of every scene; preds [V, S, S, 3] in [-1, 1]."""
   from eval import metrics
-  per_image = metrics.image_metrics(pred, gt, lpips=min(gt.shape[1:3]) >= 16)
-  return {k: float(np.mean(per_image.get(k, np.nan))) for k in ("psnr", "ssim", "lpips")}
+  rows = {"psnr": [], "ssim": [], "lpips": [], "class": []}
+  for pred, s in zip(preds, scenes):
+    keep = np.arange(len(pred)) != s["ref"]
+    m = metrics.image_metrics(to_unit(pred[keep]), to_unit(s["targets"][keep]), lpips=True)
+    for k in ("psnr", "ssim", "lpips"):
+      rows[k] += list(m[k])
+    rows["class"] += [s["class"]] * int(keep.sum())
+  cls = np.array(rows["class"])
+  out = {k: float(np.mean(rows[k])) for k in ("psnr", "ssim", "lpips")}
+  for c in ("standard", "shiny"):
+    out[f"psnr_{c}"] = float(np.mean(np.array(rows["psnr"])[cls == c])) if np.any(cls == c) else float("nan")
+  return out
+
+
+def vae_round_trip(model, scenes: list[dict]) -> list[np.ndarray]:
+  import jax.numpy as jnp
+  from relight import vae as vae_lib
+  out = []
+  for s in scenes:
+    mean, _ = vae_lib.encode_jit(model.vae, jnp.asarray(s["targets"]))
+    out.append(np.clip(np.asarray(vae_lib.decode_jit(model.vae, mean)), -1, 1))
+  return out
+
+
+def relight_all(model, scenes, group_size, steps, guidance, sampler) -> tuple[list[np.ndarray], float]:
+  from relight import cli as relight_cli
+  preds, t0 = [], time.perf_counter()
+  for s in scenes:
+    relit = relight_cli.relight_views(model, s["inputs"], s["c2w"], s["K"], s["ref"], group_size,
+                                      steps=steps, guidance=guidance, sampler=sampler)
+    pred = s["inputs"].copy()  # the reference keeps its pixels (and is not scored)
+    for v, img in relit.items():
+      pred[v] = img
+    preds.append(pred)
+  return preds, time.perf_counter() - t0
 
 
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--checkpoint", action="append", required=True)
-  p.add_argument("--scene", type=Path, default=None)
-  p.add_argument("--size", type=int, default=64)
-  p.add_argument("--steps", type=int, default=20, help="sampler steps")
+  p.add_argument("--checkpoint", required=True, help="relight export or training run")
+  p.add_argument("--heldout", type=Path, default=None, help="held-out dataset (default: render it into OUT/heldout)")
+  p.add_argument("--group-sizes", type=int, nargs="+", default=[1, 2, 4, 8],
+                 help="N: views relit jointly with the reference")
+  p.add_argument("--steps", type=int, nargs="+", default=None, help="sampler steps (default: the checkpoint's)")
+  p.add_argument("--guidance", type=float, nargs="+", default=None, help="CFG scales (default: the checkpoint's)")
+  p.add_argument("--sampler", default="ddim", choices=("ddim", "dpmpp2m"))
   p.add_argument("--out", type=Path, default=ROOT / "runs" / "bench_relight_quality")
+  p.add_argument("--quick", action="store_true", help="N = 1 and 8 only, the default steps only")
   a = p.parse_args(argv)
-  from eval import scene as scene_lib
   from relight import cli as relight_cli
-  scene_dir = a.scene
-  if scene_dir is None:
-    scene_dir = a.out / f"shiny_{a.size}"
-    if not (scene_dir / "scene.json").exists():
-      os.environ.setdefault("DRJIT_LIBLLVM_PATH", "/usr/lib/x86_64-linux-gnu/libLLVM-19.so")
-      import datagen
-      datagen.builtin_scene("shiny_demo", scene_dir, size=a.size)
-  scene = scene_lib.load_scene(scene_dir)
-  gt = scene_lib.load_split(scene, "train", image_set="relit_gt", color_space="srgb")
-  raw = scene_lib.load_split(scene, "train", color_space="srgb")
-  keep = np.arange(len(gt.names)) != gt.reference_index  # the reference is an input, not a result
-  rows = [("no relighting (raw inputs)", scores(raw.images[keep], gt.images[keep]), 0.0)]
-  for k, ckpt in enumerate(a.checkpoint):
-    out = a.out / f"relit_{k}"
-    t0 = time.perf_counter()
-    relight_cli.relight_scene(ckpt, scene_dir, out, steps=a.steps, progress=False)
-    seconds = time.perf_counter() - t0
-    relit = scene_lib.load_split(scene_lib.load_scene(out), "train", color_space="srgb")
-    rows.append((str(ckpt), scores(relit.images[keep], gt.images[keep]), seconds))
-  print(f"\n== relit non-reference training views vs relit_gt ({scene_dir}, {int(keep.sum())} views, "
-        f"{gt.height}x{gt.width}, {a.steps} sampler steps)")
-  print(f"{'method':48s} {'PSNR':>7s} {'SSIM':>6s} {'LPIPS':>6s} {'seconds':>8s}")
-  for name, s, sec in rows:
-    print(f"{name[-48:]:48s} {s['psnr']:7.2f} {s['ssim']:6.3f} {s['lpips']:6.3f} {sec:8.1f}")
+  from relight import baselines
+  model = relight_cli.load_model(a.checkpoint)
+  default_steps, default_guidance = relight_cli.inference_defaults(model)
+  steps_list = a.steps or [default_steps]
+  guidance_list = a.guidance or [default_guidance]
+  if a.quick:
+    a.group_sizes, steps_list, guidance_list = sorted({1, max(a.group_sizes)}), steps_list[:1], guidance_list[:1]
+  heldout = a.heldout or render_heldout(a.out / "heldout")
+  scenes = load_heldout(heldout, model.image_size)
+  rows = []
+
+  def add(name, n, steps, guidance, preds, seconds):
+    rows.append(dict(method=name, N=n, steps=steps, guidance=guidance, seconds=seconds, **score(preds, scenes)))
+    r = rows[-1]
+    print(f"  {name:28s} N={n!s:>2} steps={steps!s:>3} w={guidance!s:>4}: PSNR {r['psnr']:.2f} "
+          f"SSIM {r['ssim']:.3f} LPIPS {r['lpips']:.3f} ({seconds:.1f} s)", flush=True)
+
+  add("identity (no relighting)", "-", "-", "-", [s["inputs"] for s in scenes], 0.0)
+  t0 = time.perf_counter()
+  transfer = [baselines.color_transfer(to_unit(s["inputs"]), s["masks"], s["ref"]) * 2 - 1 for s in scenes]
+  add("colour transfer", "-", "-", "-", transfer, time.perf_counter() - t0)
+  t0 = time.perf_counter()
+  add("VAE ceiling (relit_gt round trip)", "-", "-", "-", vae_round_trip(model, scenes), time.perf_counter() - t0)
+  for n in a.group_sizes:
+    preds, seconds = relight_all(model, scenes, n + 1, steps_list[0], guidance_list[0], a.sampler)
+    add("model", n, steps_list[0], guidance_list[0], preds, seconds)
+  n = max(a.group_sizes)
+  for steps in steps_list:
+    for guidance in guidance_list:
+      if (steps, guidance) != (steps_list[0], guidance_list[0]):
+        preds, seconds = relight_all(model, scenes, n + 1, steps, guidance, a.sampler)
+        add("model", n, steps, guidance, preds, seconds)
+
+  ident, transfer_row = rows[0], rows[1]
+  print(f"\n== relit non-reference views vs relit_gt: {heldout} ({len(scenes)} scenes: "
+        f"{sum(s['class'] == 'standard' for s in scenes)} standard, {sum(s['class'] == 'shiny' for s in scenes)} shiny; "
+        f"{model.image_size} px; checkpoint {a.checkpoint}, sampler {a.sampler})")
+  header = (f"| {'method':34s} | {'N':>2s} | {'steps':>5s} | {'w':>4s} | {'PSNR':>6s} | {'SSIM':>5s} | {'LPIPS':>5s} "
+            f"| {'PSNR std.':>9s} | {'PSNR shiny':>10s} | {'seconds':>7s} |")
+  lines = [header, "|" + "|".join("-" * (len(c) + 0) for c in header.split("|")[1:-1]) + "|"]
+  for r in rows:
+    lines.append(f"| {r['method']:34s} | {r['N']!s:>2s} | {r['steps']!s:>5s} | {r['guidance']!s:>4s} | {r['psnr']:6.2f} "
+                 f"| {r['ssim']:5.3f} | {r['lpips']:5.3f} | {r['psnr_standard']:9.2f} | {r['psnr_shiny']:10.2f} "
+                 f"| {r['seconds']:7.1f} |")
+  print("\n".join(lines))
+  best = max((r for r in rows if r["method"] == "model"), key=lambda r: r["psnr"])
+  vae = rows[2]
+  checks = [
+      (f"PSNR >= 20 dB ({best['psnr']:.2f})", best["psnr"] >= 20),
+      (f"PSNR >= colour transfer + 3 dB ({transfer_row['psnr'] + 3:.2f})", best["psnr"] >= transfer_row["psnr"] + 3),
+      ("SSIM above both baselines", best["ssim"] > max(ident["ssim"], transfer_row["ssim"])),
+      ("LPIPS below both baselines", best["lpips"] < min(ident["lpips"], transfer_row["lpips"])),
+      (f"VAE round trip >= 28 dB ({vae['psnr']:.2f})", vae["psnr"] >= 28),
+  ]
+  by_n = {r["N"]: r["psnr"] for r in rows if r["method"] == "model" and r["steps"] == steps_list[0]
+          and r["guidance"] == guidance_list[0]}
+  if len(by_n) > 1:
+    checks.append((f"N = {max(by_n)} beats N = {min(by_n)} ({by_n[max(by_n)]:.2f} vs {by_n[min(by_n)]:.2f})",
+                   by_n[max(by_n)] > by_n[min(by_n)]))
+  print("\ntargets (best model row: N=%s steps=%s w=%s):" % (best["N"], best["steps"], best["guidance"]))
+  for text, ok in checks:
+    print(f"  [{'x' if ok else ' '}] {text}")
+  from eval.atomic import atomic_write_text
+  a.out.mkdir(parents=True, exist_ok=True)
+  atomic_write_text(a.out / "results.json", json.dumps({"heldout": str(heldout), "checkpoint": str(a.checkpoint),
+                                                        "rows": rows, "checks": checks}, indent=1))
+  atomic_write_text(a.out / "results.md", "\n".join(lines) + "\n")
   return 0
 
 

@@ -97,11 +97,15 @@ def mean_radiance(envmap: np.ndarray, upper_only: bool = False) -> float:
 # ----------------------------------------------------------------------------- validation and files
 
 
-def validate(envmap, where="<envmap>") -> np.ndarray:
+def validate(envmap, where="<envmap>", *, clamp_negative: bool = False) -> np.ndarray:
   """Returns a float32 [H, W, 3] map or raises InputError naming `where`.
 
   Rejects NaN, infinite and negative texels (naming the first one), wrong
   shapes and all-zero maps; 1- and 4-channel maps become RGB.
+  clamp_negative: set negative texels to 0 instead of refusing them, with a
+    warning naming `where`, the count and the most negative value. For maps
+    whose resampling rang below zero (some Poly Haven maps of @pmndrs/assets go
+    down to -149 next to the sun); NaN and infinite texels are still refused.
   """
   env = np.asarray(envmap)
   if env.ndim == 2:
@@ -115,7 +119,15 @@ def validate(envmap, where="<envmap>") -> np.ndarray:
   elif env.shape[-1] != 3:
     raise InputError(where, f"environment map must have 1, 3 or 4 channels, got {env.shape[-1]}")
   env = env.astype(np.float64)
-  for bad, what in ((np.isnan(env), "NaN"), (np.isinf(env), "infinite"), (env < 0, "negative")):
+  for bad, what in ((np.isnan(env), "NaN"), (np.isinf(env), "infinite")):
+    if np.any(bad):
+      r, c, _ = np.argwhere(bad)[0]
+      raise InputError(where, f"environment map has {int(bad.any(-1).sum())} {what} texel(s), first at row {r}, column {c}")
+  if clamp_negative and np.any(env < 0):
+    count, lowest = int((env < 0).any(-1).sum()), float(env.min())
+    warnings.warn(f"{where}: clamped {count} negative texel(s) (down to {lowest:.4g}) to 0", stacklevel=2)
+    env = np.maximum(env, 0.0)
+  for bad, what in ((env < 0, "negative"),):
     if np.any(bad):
       r, c, _ = np.argwhere(bad)[0]
       raise InputError(where, f"environment map has {int(bad.any(-1).sum())} {what} texel(s), first at row {r}, column {c}")

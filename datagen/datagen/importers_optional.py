@@ -27,6 +27,7 @@ import tempfile
 from pathlib import Path
 
 from datagen import envmaps
+from eval import imageio
 from eval.errors import InputError
 
 _BASE64 = re.compile(r"base64,([A-Za-z0-9+/=\s]+)")
@@ -52,7 +53,12 @@ def pybullet_meshes(limit: int | None = None) -> list[Path]:
 
 
 def decode_exr_js(js_path, out_path) -> Path:
-  """One `@pmndrs/assets` hdri/*.exr.js -> a validated EXR file (atomic)."""
+  """One `@pmndrs/assets` hdri/*.exr.js -> a validated EXR file (atomic).
+
+  Negative texels (resampling ringing in some of these maps) are clamped to 0
+  with a warning naming the file (envmaps.validate's clamp_negative); NaN and
+  infinite texels are refused.
+  """
   js_path = Path(js_path)
   try:
     text = js_path.read_text()
@@ -70,7 +76,7 @@ def decode_exr_js(js_path, out_path) -> Path:
   with tempfile.TemporaryDirectory() as tmp:
     raw = Path(tmp) / "map.exr"
     raw.write_bytes(payload)
-    env = envmaps.load_envmap(raw)
+    env = envmaps.validate(imageio.read_image(raw), js_path, clamp_negative=True)
   out_path = Path(out_path)
   envmaps.save_envmap(out_path, env)
   return out_path

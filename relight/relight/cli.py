@@ -36,6 +36,7 @@ from eval import imageio
 from eval.atomic import atomic_dir, atomic_write_text
 from eval.errors import InputError
 from eval.scene import load_scene, load_split, save_scene
+from relight import conditioning
 from relight import data as data_lib
 from relight import train as train_lib
 
@@ -132,6 +133,14 @@ def load_model(checkpoint) -> LoadedModel:
                      int(record.get("frames", 8)), record)
 
 
+def inference_defaults(model: LoadedModel) -> tuple[int, float]:
+  """(sampler steps, guidance scale) the checkpoint was validated with: its record's
+  "inference" entry (written when it was exported and scored on the held-out set),
+  else 20 steps at guidance 3 (the paper's sampler settings)."""
+  chosen = model.record.get("inference") or {}
+  return int(chosen.get("steps", 20)), float(chosen.get("guidance", 3.0))
+
+
 # ----------------------------------------------------------------------------- relighting
 
 
@@ -169,20 +178,39 @@ def measured_lit_alike(images: np.ndarray, masks: np.ndarray | None, *, chroma_t
 
 def _relight_group(model: LoadedModel, inputs, c2w, intrinsics, *, steps, guidance, sampler, rng):
   """inputs [N, S, S, 3] in [-1, 1] (view 0 the reference) -> relit [N, S, S, 3] in [-1, 1]."""
-  lib = train_lib.model_lib()
-  mean, _ = model.vae.encode(jnp.asarray(inputs))
-  cond = (mean * model.latent_scale)[None]
-  latent_hw, image_hw = cond.shape[2:4], inputs.shape[1:3]
-  rays = lib.raymaps(jnp.asarray(c2w), jnp.asarray(intrinsics), latent_hw, image_hw, 0)[None]
-  ref = jnp.zeros(cond.shape[:4] + (1,)).at[:, 0].set(1.0)
-  z = lib.sample(model.unet, cond, rays.astype(cond.dtype), ref, sampler=sampler, steps=steps,
-                 guidance_scale=guidance, rng=rng, schedule=lib.NoiseSchedule())
-  return np.asarray(jnp.clip(model.vae.decode(z[0] / model.latent_scale), -1.0, 1.0))
+  relit = conditioning.relit_images(model.unet, model.vae, model.latent_scale, inputs[None], c2w[None],
+                                    intrinsics[None], steps=steps, guidance=guidance, sampler=sampler,
+                                    rng=rng, schedule=train_lib.model_lib().NoiseSchedule())
+  return np.asarray(relit[0])
 
 
-def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=None, steps=20,
-                  guidance=3.0, sampler="ddim", seed=0, progress=True, log=print) -> dict:
-  """Relights scene_dir into out_dir (see module doc). Returns a summary dict."""
+def relight_views(model: LoadedModel, inputs, camera_to_world, intrinsics, reference: int, group_size: int,
+                  *, steps, guidance, sampler, seed=0, progress=False) -> dict:
+  """Relights every view of one scene at the model's resolution in groups with the reference.
+
+  inputs [V, S, S, 3] in [-1, 1], camera_to_world [V, 4, 4], intrinsics [V, 3, 3] (pixels of S).
+  Returns {view: relit [S, S, 3] in [-1, 1]} for every view but the reference.
+  """
+  groups = relight_groups(len(inputs), reference, group_size)
+  relit = {}
+  from tqdm import tqdm
+  rng = jax.random.key(seed)
+  for g, group in enumerate(tqdm(groups, desc="relight groups", disable=not progress)):
+    padded = group + [group[1 + k % (len(group) - 1)] for k in range(group_size - len(group))] \
+        if len(group) > 1 else group
+    out = _relight_group(model, inputs[padded], camera_to_world[padded], intrinsics[padded],
+                         steps=steps, guidance=guidance, sampler=sampler, rng=jax.random.fold_in(rng, g))
+    for k, v in enumerate(group[1:], start=1):
+      relit[v] = out[k]
+  return relit
+
+
+def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=None, steps=None,
+                  guidance=None, sampler="ddim", seed=0, progress=True, log=print) -> dict:
+  """Relights scene_dir into out_dir (see module doc). Returns a summary dict.
+
+  steps, guidance: None takes the checkpoint's validated settings (inference_defaults).
+  """
   scene = load_scene(scene_dir)
   train_frames = scene.frames_in("train")
   ref = scene.reference_index if reference is None else int(reference)
@@ -202,8 +230,11 @@ def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=
     return {"skipped": True, "reason": reason, "groups": []}
 
   model = load_model(checkpoint)
+  default_steps, default_guidance = inference_defaults(model)
+  steps = default_steps if steps is None else int(steps)
+  guidance = default_guidance if guidance is None else float(guidance)
   group_size = model.frames if group_size is None else int(group_size)
-  groups = relight_groups(len(train_frames), ref, group_size)
+  groups = relight_groups(len(train_frames), ref, group_size)  # validates group_size
   size = model.image_size
   if split.width % size or split.height != split.width:
     raise InputError(scene.root, f"images of {split.width}x{split.height} cannot be box-downsampled to "
@@ -211,17 +242,8 @@ def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=
   srgb = load_split(scene, "train", color_space="srgb")
   inputs = np.clip(data_lib.box_downsample(srgb.images, size), 0, 1) * 2 - 1
   intrinsics = data_lib.scale_intrinsics(srgb.intrinsics, size / srgb.width)
-  relit = {}
-  from tqdm import tqdm
-  bar = tqdm(groups, desc="relight groups", disable=not progress)
-  rng = jax.random.key(seed)
-  for g, group in enumerate(bar):
-    padded = group + [group[1 + k % (len(group) - 1)] for k in range(group_size - len(group))] \
-        if len(group) > 1 else group
-    out = _relight_group(model, inputs[padded], srgb.camera_to_world[padded], intrinsics[padded],
-                         steps=steps, guidance=guidance, sampler=sampler, rng=jax.random.fold_in(rng, g))
-    for k, v in enumerate(group[1:], start=1):
-      relit[v] = out[k]
+  relit = relight_views(model, inputs, srgb.camera_to_world, intrinsics, ref, group_size, steps=steps,
+                        guidance=guidance, sampler=sampler, seed=seed, progress=progress)
   ref_id = train_frames[ref].illumination
   with atomic_dir(out_dir) as tmp:
     shutil.copytree(scene.root, tmp, dirs_exist_ok=True)
@@ -257,8 +279,9 @@ def main(argv=None) -> int:
   p.add_argument("--out", required=True, help="output scene folder")
   p.add_argument("--reference", type=int, default=None, help="training-frame index of the reference (default: the scene's)")
   p.add_argument("--group-size", type=int, default=None, help="views per group incl. the reference (default: the model's N)")
-  p.add_argument("--steps", type=int, default=20, help="sampler steps")
-  p.add_argument("--guidance", type=float, default=3.0, help="classifier-free guidance scale")
+  p.add_argument("--steps", type=int, default=None, help="sampler steps (default: the checkpoint's validated setting)")
+  p.add_argument("--guidance", type=float, default=None,
+                 help="classifier-free guidance scale (default: the checkpoint's validated setting)")
   p.add_argument("--sampler", default="ddim", choices=("ddim", "dpmpp2m"))
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--no-progress", action="store_true")

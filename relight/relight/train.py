@@ -47,7 +47,9 @@ import optax
 from flax import nnx
 
 from relight import checkpoint as ckpt_lib
+from relight import conditioning
 from relight import data as data_lib
+from relight import heldout as heldout_lib
 from relight import mesh as mesh_lib
 
 # ----------------------------------------------------------------------------- model seam
@@ -228,21 +230,9 @@ class StepFns:
   def encode(self, vae_params, batch, latent_scale):
     """Raw batch -> the denoiser's batch: latents [B, N, h, w, C], raymaps, reference map."""
     vae = nnx.merge(self.vae_graph, vae_params, self.vae_rest)
-    lib = model_lib()
-    b, n = batch["inputs"].shape[:2]
-    image_hw = batch["inputs"].shape[2:4]
-
-    def latents(images):
-      mean, _ = vae.encode(images.reshape((-1,) + images.shape[2:]))
-      return jax.lax.stop_gradient(mean * latent_scale).reshape((b, n) + mean.shape[1:])
-
-    cond, target = latents(batch["inputs"]), latents(batch["targets"])
-    latent_hw = cond.shape[2:4]
-    rays = jax.vmap(lambda c2w, k: lib.raymaps(c2w, k, latent_hw, image_hw, 0))(
-        batch["camera_to_world"], batch["intrinsics"])
-    ref = jnp.zeros((b, n) + latent_hw + (1,), cond.dtype).at[:, 0].set(1.0)
-    return {"target_latents": target, "cond_latents": cond, "raymaps": rays.astype(cond.dtype),
-            "reference_map": ref}
+    cond = conditioning.build(vae, batch["inputs"], batch["camera_to_world"], batch["intrinsics"],
+                              latent_scale)
+    return dict(cond, target_latents=conditioning.encode_latents(vae, batch["targets"], latent_scale))
 
   def unet_update(self, unet_part, latent_batch, rng, lr, step):
     lib = model_lib()
@@ -317,24 +307,23 @@ class _StopFlag:
     return bool(np.any(flags))
 
 
-class LossLog:
-  """loss.csv (one row per step, flushed) written by process 0; truncated on resume."""
+class CsvLog:
+  """A CSV written by process 0, a row per call, flushed; on resume the rows up to the
+  resumed step are kept and the rest dropped (they will be redone)."""
 
-  FIELDS = ("step", "stage", "frames", "loss", "grad_norm", "lr", "seconds")
-
-  def __init__(self, path: Path, resume_step: int):
-    self.path = path
+  def __init__(self, path: Path, fields, resume_step: int):
+    self.path, self.fields = path, tuple(fields)
     self.enabled = jax.process_index() == 0
+    self.kept = []
     if not self.enabled:
       return
-    rows = []
     if path.exists() and resume_step > 0:
       with path.open() as f:
-        rows = [r for r in csv.DictReader(f) if int(r["step"]) <= resume_step]
+        self.kept = [r for r in csv.DictReader(f) if int(r["step"]) <= resume_step]
     self.file = path.open("w", newline="")
-    self.writer = csv.DictWriter(self.file, self.FIELDS)
+    self.writer = csv.DictWriter(self.file, self.fields)
     self.writer.writeheader()
-    self.writer.writerows(rows)
+    self.writer.writerows(self.kept)
     self.file.flush()
 
   def write(self, **row):
@@ -345,6 +334,84 @@ class LossLog:
   def close(self):
     if self.enabled:
       self.file.close()
+
+
+class LossLog(CsvLog):
+  """loss.csv: one row per step."""
+
+  FIELDS = ("step", "stage", "frames", "loss", "grad_norm", "lr", "seconds")
+
+  def __init__(self, path: Path, resume_step: int):
+    super().__init__(path, self.FIELDS, resume_step)
+
+  def train_seconds(self) -> float:
+    """Seconds of training steps in the kept rows (where a resumed run's clock starts)."""
+    return float(sum(float(r["seconds"]) for r in self.kept))
+
+
+class HeldoutScorer:
+  """Scores the EMA model on a few held-out groups every `every` steps: heldout.csv
+  (held-out PSNR against training seconds, beside the identity and colour-transfer
+  baselines of the same views) and heldout.png. Cheap: `sampler_steps` DDIM steps
+  without guidance on reference + (frames - 1) views of each scene."""
+
+  FIELDS = ("step", "stage", "frames", "train_seconds", "psnr", "identity_psnr", "color_transfer_psnr")
+
+  def __init__(self, out: Path, dataset, *, every: int, frames: int, max_scenes: int, image_size: int,
+               sampler_steps: int, resume_step: int):
+    self.every, self.sampler_steps = int(every), int(sampler_steps)
+    self.groups = heldout_lib.load_groups(dataset, frames=frames, image_size=image_size,
+                                          max_scenes=max_scenes)
+    self.baselines = {k: float(heldout_lib.group_psnr(v, self.groups).mean())
+                      for k, v in heldout_lib.baseline_images(self.groups).items()}
+    self.log = CsvLog(out / "heldout.csv", self.FIELDS, resume_step)
+    self.png = out / "heldout.png"
+    _log(f"held-out set: {len(self.groups.names)} groups of {frames} views; baselines PSNR "
+         + ", ".join(f"{k} {v:.2f} dB" for k, v in self.baselines.items()))
+
+  def due(self, step: int, stage_end: int) -> bool:
+    return self.every > 0 and (step % self.every == 0 or step == stage_end)
+
+  def score(self, fns, state, latent_scale, *, step, stage, frames, train_seconds) -> float:
+    unet = nnx.merge(fns.unet_graph, state["unet"]["ema"], fns.unet_rest)
+    vae = nnx.merge(fns.vae_graph, state["vae"]["ema"], fns.vae_rest)
+    g = self.groups
+    relit = conditioning.relit_images(unet, vae, latent_scale, g.inputs, g.camera_to_world, g.intrinsics,
+                                      steps=self.sampler_steps, guidance=1.0, sampler="ddim",
+                                      rng=jax.random.key(0), schedule=fns.schedule)
+    value = float(heldout_lib.group_psnr(np.asarray(relit), g).mean())
+    self.log.write(step=step, stage=stage, frames=frames, train_seconds=f"{train_seconds:.1f}",
+                   psnr=f"{value:.3f}", identity_psnr=f"{self.baselines['identity']:.3f}",
+                   color_transfer_psnr=f"{self.baselines['color transfer']:.3f}")
+    return value
+
+  def close(self):
+    self.log.close()
+    if jax.process_index() == 0:
+      plot_heldout(self.log.path, self.png)
+
+
+def plot_heldout(csv_path: Path, png_path: Path) -> None:
+  """Held-out PSNR against training minutes, with the baselines as lines."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  with csv_path.open() as f:
+    rows = list(csv.DictReader(f))
+  if not rows:
+    return
+  minutes = [float(r["train_seconds"]) / 60 for r in rows]
+  fig, ax = plt.subplots(figsize=(7, 4))
+  ax.plot(minutes, [float(r["psnr"]) for r in rows], "o-", label="model (EMA)")
+  for key, label, style in (("identity_psnr", "identity (no relighting)", ":"),
+                            ("color_transfer_psnr", "colour transfer", "--")):
+    ax.axhline(float(rows[-1][key]), color="gray", linestyle=style, label=label)
+  ax.set_xlabel("training minutes")
+  ax.set_ylabel("held-out PSNR (dB)")
+  ax.legend()
+  fig.tight_layout()
+  fig.savefig(png_path, dpi=100)
+  plt.close(fig)
 
 
 def plot_loss(csv_path: Path, png_path: Path) -> None:
@@ -378,7 +445,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
           num_devices: int | None = None, fsdp: int = 1, checkpoint_every: int = 100,
           max_to_keep: int = 2, async_checkpoints: bool = True, unet_config=None,
           vae_config=None, latent_scale_batches: int = 2, progress: bool = True,
-          stop_at_step: int | None = None) -> dict:
+          stop_at_step: int | None = None, heldout=None, heldout_every: int = 0,
+          heldout_frames: int = 4, heldout_scenes: int = 8, heldout_sampler_steps: int = 1) -> dict:
   """Trains (or resumes) a run in `out`; returns {"step", "stage", "loss", ...}.
 
   dataset: a dataset folder (manifest.json), a scene folder, or a list of them.
@@ -389,6 +457,10 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
   vae_lpips_weight: weight of an LPIPS term (eval's, net `vae_lpips_net`) in the
     VAE stage, next to L1 + KL; 0 leaves it out. Images must be >= 16 px (alex) or 32 px (vgg).
   stop_at_step: stop (with a checkpoint) after this global step; for tests/benches.
+  heldout: a held-out dataset (manifest.json or scene folders with relit_gt); with
+    heldout_every > 0 the EMA model is scored on `heldout_scenes` groups of
+    `heldout_frames` views every `heldout_every` denoiser steps and at each stage end
+    (HeldoutScorer: heldout.csv, heldout.png). Single-process runs only.
   """
   lib = model_lib()
   out = Path(out)
@@ -451,6 +523,15 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
   stop = _StopFlag()
   stop.install()
   log = LossLog(out / "loss.csv", start)
+  train_seconds = log.train_seconds()
+  scorer = None
+  if heldout is not None and heldout_every > 0:
+    if jax.process_count() > 1:
+      _log("held-out scoring runs in single-process runs only; skipped")
+    else:
+      scorer = HeldoutScorer(out, heldout, every=heldout_every, frames=heldout_frames,
+                             max_scenes=heldout_scenes, image_size=image_size,
+                             sampler_steps=heldout_sampler_steps, resume_step=start)
   step, loss, stopped = start, float("nan"), None
   end = plan.total_steps if stop_at_step is None else min(plan.total_steps, stop_at_step)
   try:
@@ -478,12 +559,21 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
         if not np.isfinite(loss):
           raise FloatingPointError(f"non-finite loss {loss} at step {step} (stage {k})")
         step += 1
+        seconds = time.perf_counter() - t0
+        train_seconds += seconds
         log.write(step=step, stage=k, frames=stage.frames, loss=f"{loss:.6g}",
                   grad_norm=f"{float(metrics['grad_norm']):.6g}", lr=f"{lr:.6g}",
-                  seconds=f"{time.perf_counter() - t0:.4f}")
+                  seconds=f"{seconds:.4f}")
+        postfix = {"loss": f"{loss:.4f}"}
+        if scorer is not None and k >= 1 and scorer.due(step - stage_start, stage_end - stage_start):
+          held = scorer.score(fns, state, latent_scale, step=step, stage=k, frames=stage.frames,
+                              train_seconds=train_seconds)
+          postfix["heldout_psnr"] = f"{held:.2f}"
+          if bar is None:
+            _log(f"step {step}: held-out PSNR {held:.2f} dB")
         if bar is not None:
           bar.update(1)
-          bar.set_postfix(loss=f"{loss:.4f}")
+          bar.set_postfix(**postfix)
         record = {"stage": k, "latent_scale": latent_scale, "data": iterator.state(),
                   "frames": stage.frames, "unet_config": _config_dict(unet_config),
                   "vae_config": _config_dict(vae_config), "image_size": image_size}
@@ -504,6 +594,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
   finally:
     stop.uninstall()
     log.close()
+    if scorer is not None:
+      scorer.close()
     checkpointer.close()
   if jax.process_index() == 0:
     (out / "config_operative.gin").write_text(gin.operative_config_str())

@@ -1,7 +1,8 @@
-"""KL autoencoder (Stable Diffusion style): 8 latent channels, downsampling 8.
+"""KL autoencoder (Stable Diffusion style): 8 latent channels, downsampling 2^(levels - 1).
 
-encode(x [B, H, W, 3] in [-1, 1]) -> (mean, logvar) [B, H/8, W/8, 8];
-decode(z) -> [B, H, W, 3]. The diffusion model works on
+encode(x [B, H, W, 3] in [-1, 1]) -> (mean, logvar) [B, H/f, W/f, 8], f = `downsampling`
+(SD and the paper: 4 levels, f = 8, 512 -> 64x64x8; the CPU-scale model: 3 levels, f = 4,
+64 -> 16x16x8); decode(z) -> [B, H, W, 3]. The diffusion model works on
 `latent_scale * z`, with latent_scale = 1 / std(z) measured on data by
 `measure_latent_scale` and saved with the checkpoint by the trainer.
 """
@@ -22,7 +23,7 @@ LOGVAR_RANGE = (-30.0, 20.0)  # SD's clamp: keeps exp(logvar) finite
 @gin.configurable
 @dataclasses.dataclass(frozen=True)
 class VAEConfig:
-  """Widths per level; len(channels) - 1 downsamplings (4 levels -> factor 8)."""
+  """Widths per level; len(channels) - 1 downsamplings (4 levels -> factor 8, 3 -> 4)."""
   channels: tuple[int, ...] = (32, 64, 64, 64)
   num_res_blocks: int = 1
   latent_channels: int = 8
@@ -30,8 +31,8 @@ class VAEConfig:
   mid_attention: bool = True
 
   def __post_init__(self):
-    if len(self.channels) != 4:
-      raise ValueError(f"VAEConfig: need 4 levels for downsampling 8, got {self.channels}")
+    if len(self.channels) < 1:
+      raise ValueError(f"VAEConfig: need at least one level, got {self.channels}")
     if any(c % self.norm_groups for c in self.channels):
       raise ValueError(f"VAEConfig: widths {self.channels} not divisible by {self.norm_groups}")
 
@@ -145,7 +146,7 @@ class KLAutoencoder(nnx.Module):
     self.decoder = Decoder(config, rngs=rngs)
 
   def encode(self, x):
-    """x [B, H, W, 3] in [-1, 1] -> (mean, logvar), each [B, H/8, W/8, latent]."""
+    """x [B, H, W, 3] in [-1, 1] -> (mean, logvar), each [B, H/f, W/f, latent]."""
     f = self.config.downsampling
     if x.ndim != 4 or x.shape[-1] != 3 or x.shape[1] % f or x.shape[2] % f:
       raise ValueError(f"KLAutoencoder.encode: need [B, H, W, 3] with H, W divisible by {f}, "
@@ -154,7 +155,7 @@ class KLAutoencoder(nnx.Module):
     return mean, jnp.clip(logvar, *LOGVAR_RANGE)
 
   def decode(self, z):
-    """z [B, h, w, latent] -> x [B, 8h, 8w, 3] (unbounded; ~[-1, 1] once trained)."""
+    """z [B, h, w, latent] -> x [B, f h, f w, 3] (unbounded; ~[-1, 1] once trained)."""
     return self.decoder(z)
 
   def __call__(self, x, rng):

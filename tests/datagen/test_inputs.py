@@ -115,6 +115,21 @@ def test_envmap_with_bad_texels_raises_input_error(tmp_path, bad, what):
     envmaps.validate(env, "array")
 
 
+def test_negative_texels_clamped_only_when_asked_and_nan_still_refused():
+  env = np.ones((8, 16, 3), np.float32)
+  env[2, 3, 0], env[5, 7, 2] = -149.0, -0.5
+  with pytest.warns(UserWarning, match=r"resampled\.exr: clamped 2 negative texel\(s\) \(down to -149\)"):
+    out = envmaps.validate(env, "resampled.exr", clamp_negative=True)
+  want = env.copy()
+  want[want < 0] = 0.0
+  np.testing.assert_array_equal(out, want)
+  with pytest.raises(InputError, match="negative"):
+    envmaps.validate(env, "resampled.exr")
+  env[1, 1, 1] = np.nan
+  with pytest.raises(InputError, match="NaN"):
+    envmaps.validate(env, "resampled.exr", clamp_negative=True)
+
+
 def test_black_or_missing_envmap_rejected(tmp_path):
   with pytest.raises(InputError, match="black"):
     envmaps.validate(np.zeros((4, 8, 3)), "black")

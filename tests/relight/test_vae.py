@@ -38,6 +38,18 @@ def test_encode_decode_shapes_and_downsampling(vae, images):
     vae.encode(jnp.zeros((1, 20, 32, 3)))
 
 
+def test_three_levels_downsample_by_four():
+  """The CPU-scale layout: 64 px -> 16 x 16 latents; the factor follows the level count."""
+  cfg = vae_lib.VAEConfig(channels=(8, 16, 16), norm_groups=8, mid_attention=False)
+  assert cfg.downsampling == 4 and vae_lib.VAEConfig.paper().downsampling == 8
+  model = nnx.eval_shape(lambda: vae_lib.KLAutoencoder(cfg, rngs=nnx.Rngs(0)))
+  mean, _ = nnx.eval_shape(lambda m, x: m.encode(x), model, jnp.zeros((2, 64, 64, 3)))
+  assert mean.shape == (2, 16, 16, 8)
+  assert nnx.eval_shape(lambda m, z: m.decode(z), model, mean).shape == (2, 64, 64, 3)
+  with pytest.raises(ValueError, match="divisible by 4"):
+    nnx.eval_shape(lambda m, x: m.encode(x), model, jnp.zeros((1, 30, 32, 3)))
+
+
 def test_kl_matches_closed_form_and_logvar_is_bounded():
   rng = np.random.default_rng(0)
   mean, logvar = rng.normal(size=(2, 3, 3, 8)), rng.normal(size=(2, 3, 3, 8))

@@ -1,0 +1,65 @@
+"""The denoiser's conditioning of groups of views: one builder for the trainer, its
+held-out scoring and the relight CLI.
+
+A group is N views of one scene with the reference at index 0. Its conditioning is
+the VAE posterior means of the input images (times the latent scale), raymaps
+relative to the reference camera at latent resolution, and the one-channel
+reference map (ones on view 0).
+"""
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from relight import raymap as raymap_lib
+from relight import sampling
+
+
+def encode_latents(vae, images, latent_scale):
+  """images [B, N, H, W, 3] in [-1, 1] -> scaled posterior means [B, N, h, w, C] (no gradient)."""
+  b, n = images.shape[:2]
+  mean, _ = vae.encode(images.reshape((-1,) + images.shape[2:]))
+  return jax.lax.stop_gradient(mean * latent_scale).reshape((b, n) + mean.shape[1:])
+
+
+def build(vae, inputs, camera_to_world, intrinsics, latent_scale):
+  """Conditioning of B groups, the reference first in each.
+
+  Args:
+    vae: KLAutoencoder.
+    inputs: [B, N, H, W, 3] input images in [-1, 1].
+    camera_to_world: [B, N, 4, 4]; intrinsics: [B, N, 3, 3] in pixels of H x W.
+    latent_scale: scalar (1 / std of the VAE latents).
+  Returns:
+    {"cond_latents" [B, N, h, w, C], "raymaps" [B, N, h, w, 6],
+     "reference_map" [B, N, h, w, 1]}, all in the latents' dtype.
+  """
+  cond = encode_latents(vae, inputs, latent_scale)
+  n, latent_hw, image_hw = cond.shape[1], cond.shape[2:4], inputs.shape[2:4]
+  rays = jax.vmap(lambda c2w, k: raymap_lib.raymaps(c2w, k, latent_hw, image_hw, 0))(
+      camera_to_world, intrinsics)
+  ref = jnp.broadcast_to(raymap_lib.reference_map(n, latent_hw, 0), cond.shape[:4] + (1,))
+  return {"cond_latents": cond, "raymaps": rays.astype(cond.dtype),
+          "reference_map": ref.astype(cond.dtype)}
+
+
+def relit_images(unet, vae, latent_scale, inputs, camera_to_world, intrinsics, *, steps, guidance,
+                 sampler, rng, schedule):
+  """Relights B groups: inputs [B, N, H, W, 3] in [-1, 1] (view 0 the reference) ->
+  [B, N, H, W, 3] in [-1, 1], every view lit like view 0 (the reference's own output
+  is the model's too; callers keep the reference's pixels)."""
+  cond = _build_jit(vae, jnp.asarray(inputs), jnp.asarray(camera_to_world, jnp.float32),
+                    jnp.asarray(intrinsics, jnp.float32), jnp.float32(latent_scale))
+  z = sampling.sample(unet, cond["cond_latents"], cond["raymaps"], cond["reference_map"],
+                      sampler=sampler, steps=steps, guidance_scale=guidance, rng=rng,
+                      schedule=schedule)
+  return _decode_jit(vae, z, jnp.float32(latent_scale))
+
+
+def _decode(vae, z, latent_scale):
+  b, n = z.shape[:2]
+  x = vae.decode(z.reshape((-1,) + z.shape[2:]) / latent_scale)
+  return jnp.clip(x, -1.0, 1.0).reshape((b, n) + x.shape[1:])
+
+
+_build_jit = nnx.jit(build)
+_decode_jit = nnx.jit(_decode)
