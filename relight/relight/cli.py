@@ -95,14 +95,24 @@ def _read_run(run: Path):
   return {"unet": state["unet"]["ema"], "vae": state["vae"]["ema"]}, out["record"]
 
 
-def export(run, out) -> Path:
-  """Inference checkpoint (EMA weights + record) of a training run's latest step."""
+def export(run, out, *, steps: int | None = None, guidance: float | None = None) -> Path:
+  """Inference checkpoint (EMA weights + record) of a training run's latest step.
+
+  steps, guidance: the sampler settings the export was validated with (the held-out
+  bench's choice); recorded as the record's "inference" entry, the CLI's defaults.
+  """
   params, record = _read_run(Path(run))
   if record.get("latent_scale") is None:
     raise InputError(run, "run has not reached a denoiser stage (no latent scale yet)")
+  if steps is not None or guidance is not None:
+    record = dict(record, inference={"steps": 20 if steps is None else int(steps),
+                                     "guidance": 3.0 if guidance is None else float(guidance)})
+  # float16 on disk halves the export (the CPU model: 29 -> 15 MB); load_model casts back to
+  # the modules' float32, and inference does not see the 1e-3 relative rounding.
+  half = lambda tree: {k: v.astype(np.float16) if v.dtype == np.float32 else v for k, v in _flat(tree).items()}
   with atomic_dir(out) as tmp:
-    np.savez(tmp / PARAMS_FILE, **{f"unet{k}": v for k, v in _flat(params["unet"]).items()},
-             **{f"vae{k}": v for k, v in _flat(params["vae"]).items()})
+    np.savez(tmp / PARAMS_FILE, **{f"unet{k}": v for k, v in half(params["unet"]).items()},
+             **{f"vae{k}": v for k, v in half(params["vae"]).items()})
     (tmp / EXPORT_FILE).write_text(json.dumps(record, indent=1))
   return Path(out)
 
@@ -288,6 +298,8 @@ def main(argv=None) -> int:
   e = sub.add_parser("export", help="inference checkpoint from a training run")
   e.add_argument("--run", required=True)
   e.add_argument("--out", required=True)
+  e.add_argument("--steps", type=int, default=None, help="validated sampler steps (recorded as the default)")
+  e.add_argument("--guidance", type=float, default=None, help="validated guidance scale (recorded as the default)")
   s = sub.add_parser("size", help="paper-size sizing report (eval_shape + compile on a simulated mesh)")
   s.add_argument("--config", default="paper", choices=("paper", "tiny"))
   s.add_argument("--devices", type=int, default=8, help="simulated CPU devices")
@@ -304,7 +316,7 @@ def main(argv=None) -> int:
                     group_size=args.group_size, steps=args.steps, guidance=args.guidance,
                     sampler=args.sampler, seed=args.seed, progress=not args.no_progress)
     elif args.command == "export":
-      print(f"exported {export(args.run, args.out)}")
+      print(f"exported {export(args.run, args.out, steps=args.steps, guidance=args.guidance)}")
     else:
       from relight import sizing
       report = sizing.size_in_subprocess(config=args.config, devices=args.devices, fsdp=args.fsdp,

@@ -76,3 +76,11 @@ def vae_loss(vae, images, rng, *, kl_weight, lpips_fn=None, lpips_weight=1.0):
     stats["lpips"] = perceptual
   stats["loss"] = loss
   return loss, stats
+
+
+def decoder_loss(vae, images):
+  """MSE of decode(encoder mean) against images [B, H, W, 3] in [-1, 1]: the decoder
+  fine-tuning loss (the denoiser produces latents like the encoder's means)."""
+  mean, _ = vae.encode(images)
+  mse = jnp.mean(jnp.square(vae.decode(mean) - images))
+  return mse, {"mse": mse}

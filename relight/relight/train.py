@@ -77,7 +77,8 @@ def model_lib():
         UNetConfig=unet.UNetConfig, MultiviewUNet=unet.MultiviewUNet,
         VAEConfig=vae.VAEConfig, KLAutoencoder=vae.KLAutoencoder, host_init=unet.host_init,
         raymaps=raymap.raymaps, diffusion_loss=losses.diffusion_loss,
-        vae_loss=losses.vae_loss, sample=sampling.sample, NoiseSchedule=schedule.NoiseSchedule)
+        vae_loss=losses.vae_loss, decoder_loss=losses.decoder_loss, sample=sampling.sample,
+        NoiseSchedule=schedule.NoiseSchedule)
   return _MODEL_LIB
 
 
@@ -226,6 +227,26 @@ class StepFns:
     new = dict(state, vae=apply_update(state["vae"], grads, self.vae_tx, lr, self.ema_decay, state["step"]),
                step=state["step"] + 1)
     return new, dict(stats, loss=loss, grad_norm=optax.tree.norm(grads))
+
+  def decoder_step(self, state, batch, rng, lr, stage_step):
+    """One update of the VAE decoder alone (the encoder, hence the denoiser's latents, stay
+    fixed): MSE of decode(encoder mean) on the batch's inputs and targets. The decoder's EMA
+    restarts its warm-up at the stage start (stage_step), so it follows this short stage."""
+    images = jnp.concatenate([batch["inputs"], batch["targets"]], axis=1)
+    images = images.reshape((-1,) + images.shape[2:])
+    vae = state["vae"]
+
+    def loss_fn(decoder):
+      model = nnx.merge(self.vae_graph, dict(vae["ema"], decoder=decoder), self.vae_rest)
+      return model_lib().decoder_loss(model, images)
+
+    (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(vae["params"]["decoder"])
+    all_grads = dict(jax.tree.map(jnp.zeros_like, vae["params"]), decoder=grads)
+    updates, opt = self.vae_tx.update(all_grads, vae["opt"], vae["params"])
+    decoder = jax.tree.map(lambda p, u: p - lr * u.astype(p.dtype), vae["params"]["decoder"], updates["decoder"])
+    ema = dict(vae["ema"], decoder=ema_update(vae["ema"]["decoder"], decoder, self.ema_decay, stage_step))
+    new_vae = {"params": dict(vae["params"], decoder=decoder), "opt": opt, "ema": ema}
+    return dict(state, vae=new_vae, step=state["step"] + 1), dict(stats, loss=loss, grad_norm=optax.tree.norm(grads))
 
   def encode(self, vae_params, batch, latent_scale):
     """Raw batch -> the denoiser's batch: latents [B, N, h, w, C], raymaps, reference map."""
@@ -445,7 +466,7 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
           num_devices: int | None = None, fsdp: int = 1, checkpoint_every: int = 100,
           max_to_keep: int = 2, async_checkpoints: bool = True, unet_config=None,
           vae_config=None, latent_scale_batches: int = 2, progress: bool = True,
-          stop_at_step: int | None = None, heldout=None, heldout_every: int = 0,
+          stop_at_step: int | None = None, decoder_stage=None, heldout=None, heldout_every: int = 0,
           heldout_frames: int = 4, heldout_scenes: int = 8, heldout_sampler_steps: int = 1) -> dict:
   """Trains (or resumes) a run in `out`; returns {"step", "stage", "loss", ...}.
 
@@ -457,6 +478,9 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
   vae_lpips_weight: weight of an LPIPS term (eval's, net `vae_lpips_net`) in the
     VAE stage, next to L1 + KL; 0 leaves it out. Images must be >= 16 px (alex) or 32 px (vgg).
   stop_at_step: stop (with a checkpoint) after this global step; for tests/benches.
+  decoder_stage: optional last stage {"steps", "lr", "frames"}: fine-tunes the VAE decoder
+    alone on MSE (the encoder and so the denoiser's latents stay as they are), as SD's
+    MSE-tuned decoder; it raises the VAE ceiling of the relit images.
   heldout: a held-out dataset (manifest.json or scene folders with relit_gt); with
     heldout_every > 0 the EMA model is scored on `heldout_scenes` groups of
     `heldout_frames` views every `heldout_every` denoiser steps and at each stage end
@@ -468,7 +492,9 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
   unet_config = unet_config or lib.UNetConfig()
   vae_config = vae_config or lib.VAEConfig()
   vae_stage = as_stage(dict({"frames": 1, "steps": 0, "lr": 1e-4}, **(vae_stage or {})))
-  plan = Plan((vae_stage,) + tuple(as_stage(s) for s in stages))
+  tail = (as_stage(dict({"frames": 1}, **decoder_stage)),) if decoder_stage and decoder_stage.get("steps") else ()
+  plan = Plan((vae_stage,) + tuple(as_stage(s) for s in stages) + tail)
+  decoder_k = len(plan.stages) - 1 if tail else None  # index of the decoder fine-tuning stage
   dtype = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}[compute_dtype]
   lpips_params = None  # frozen LPIPS weights of the VAE stage's perceptual term, if on
   if vae_lpips_weight and vae_stage.steps:
@@ -547,14 +573,18 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
       if k == 0:
         fn = jit_step(fns.vae_step, mesh, shardings, batch, 2)
         extra = ()
+      elif k == decoder_k:
+        fn = jit_step(fns.decoder_step, mesh, shardings, batch, 3)
+        extra = None  # the stage step, per step below
       else:
         fn = jit_step(fns.denoiser_step, mesh, shardings, batch, 3)
         extra = (jnp.float32(latent_scale),)
-      bar = _progress(progress, stage_start, stage_end, step, k, stage)
+      bar = _progress(progress, stage_start, stage_end, step, k, stage, decoder_k)
       while True:
         t0 = time.perf_counter()
         lr = stage.learning_rate(step - stage_start)
-        state, metrics = fn(state, batch, step_rng(seed, step), jnp.float32(lr), *extra)
+        step_extra = (jnp.int32(step - stage_start),) if extra is None else extra
+        state, metrics = fn(state, batch, step_rng(seed, step), jnp.float32(lr), *step_extra)
         loss = float(metrics["loss"])
         if not np.isfinite(loss):
           raise FloatingPointError(f"non-finite loss {loss} at step {step} (stage {k})")
@@ -621,11 +651,13 @@ def _config_dict(config):
   return dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
 
 
-def _progress(enabled, stage_start, stage_end, step, k, stage):
+def _progress(enabled, stage_start, stage_end, step, k, stage, decoder_k=None):
   if not enabled or jax.process_index() != 0:
     return None
   from tqdm import tqdm
   name = "VAE" if k == 0 else f"stage {k} (N={stage.frames})"
+  if decoder_k is not None and k == decoder_k:
+    name = f"stage {k} (VAE decoder)"
   return tqdm(total=stage_end - stage_start, initial=step - stage_start, desc=name, dynamic_ncols=True)
 
 
