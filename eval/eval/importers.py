@@ -1,7 +1,11 @@
 """Importers and exporters between other dataset layouts and our scene format.
 
 * NeRF-synthetic (`transforms_train.json` / `transforms_test.json`, OpenGL c2w,
-  `camera_angle_x`, RGBA PNGs whose alpha is the mask): import and export.
+  `camera_angle_x`, RGBA PNGs whose alpha is the mask): import and export. The
+  layout has no lighting field: a frame may carry an optional `"illumination"` (a
+  string or integer id; frames with equal ids were lit alike). A frame without one
+  gets illumination null (unknown), so relight measures whether the frames are lit
+  alike instead of taking them as one lighting.
 * NAVI (per-scene `annotations.json` with `camera.q` (w, x, y, z), `camera.t`,
   `focal_length` in pixels, `image_size` [h, w], `filename`, `split`; `images/`,
   `masks/`): import. NAVI's extrinsics are world-to-camera in OpenCV axes
@@ -28,6 +32,9 @@ from eval import imageio
 from eval.atomic import atomic_write_text
 from eval.errors import InputError
 from eval.scene import Bounds, Frame, Intrinsics, Scene, save_scene, set_default_reference, load_scene
+
+# Optional per-frame key of transforms_*.json (ours; NeRF-synthetic has no lighting field).
+ILLUMINATION_KEY = "illumination"
 
 
 def _read_json(path: Path):
@@ -74,6 +81,17 @@ def _downscaled(src: Path, out_root: Path, subdir: str, factor: int) -> Path:
   return dst
 
 
+def _nerf_synthetic_illumination(raw: dict, meta_path: Path, k: int) -> str | None:
+  """Frame k's ILLUMINATION_KEY as an id, or None (unknown) where the frame has none."""
+  value = raw.get(ILLUMINATION_KEY)
+  if value is None:
+    return None
+  if isinstance(value, bool) or not isinstance(value, (str, int)) or value == "":
+    raise InputError(meta_path, f"frame {k}: '{ILLUMINATION_KEY}' must be a non-empty string or an integer, "
+                                f"got {value!r}")
+  return str(value)
+
+
 def import_nerf_synthetic(src, out=None, *, splits=("train", "test"), reference: int = 0) -> Scene:
   """Imports a NeRF-synthetic scene folder; writes out/scene.json (out defaults to src)."""
   src = Path(src)
@@ -97,12 +115,12 @@ def import_nerf_synthetic(src, out=None, *, splits=("train", "test"), reference:
       frames.append(Frame(
           name=f"{split}_{k:03d}", image=_rel(image, out), split=split, color_space="srgb",
           mask="alpha", intrinsics=Intrinsics.from_fov(float(meta["camera_angle_x"]), w, h),
-          camera_to_world=c2w, illumination="original"))
+          camera_to_world=c2w, illumination=_nerf_synthetic_illumination(raw, meta_path, k)))
   set_default_reference(frames, reference)
   scene = Scene(root=out, name=src.name, frames=frames,
                 bounds=_bounds_from_cameras([f.camera_to_world for f in frames]),
                 provenance={"importer": "nerf_synthetic", "source": str(src)},
-                illuminations={"original": {"map": None}})
+                illuminations={i: {"map": None} for i in sorted({f.illumination for f in frames} - {None})})
   save_scene(scene, out)
   return scene
 
@@ -123,7 +141,9 @@ def export_nerf_synthetic(scene: Scene, out) -> None:
         raise InputError(scene.root / "scene.json", f"frame {f.name!r}: NeRF-synthetic needs one square-pixel, centred camera per split")
     meta = {"camera_angle_x": float(cameras.camera_angle_x_from_focal(intr.fx, intr.width)),
             "frames": [{"file_path": _rel(scene.path(f.image), out),
-                        "transform_matrix": np.asarray(f.camera_to_world).tolist()} for f in frames]}
+                        "transform_matrix": np.asarray(f.camera_to_world).tolist(),
+                        **({} if f.illumination is None else {ILLUMINATION_KEY: f.illumination})}
+                       for f in frames]}
     atomic_write_text(out / f"transforms_{split}.json", json.dumps(meta, indent=1))
 
 

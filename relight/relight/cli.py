@@ -167,6 +167,22 @@ def measured_lit_alike(images: np.ndarray, masks: np.ndarray | None, *, chroma_t
   return alike, stats
 
 
+def skip_reason(scene, split) -> str | None:
+  """Why relighting is skipped (the training frames are lit alike already), or None.
+
+  split: the scene's training split in linear RGB. Known ids decide: one id on every
+  frame is lit alike, several ids are not. Where any id is unknown (None, e.g. a
+  NeRF-synthetic import without per-frame ids) the measured consistency test decides.
+  """
+  ids = split.illumination_ids
+  if scene.lit_alike():
+    return f"all {len(ids)} training frames carry illumination id {ids[0]!r}"
+  if None not in ids:
+    return None
+  alike, stats = measured_lit_alike(split.images, split.masks)
+  return f"measured consistency test passed ({stats})" if alike else None
+
+
 def _relight_group(model: LoadedModel, inputs, c2w, intrinsics, *, steps, guidance, sampler, rng):
   """inputs [N, S, S, 3] in [-1, 1] (view 0 the reference) -> relit [N, S, S, 3] in [-1, 1]."""
   lib = train_lib.model_lib()
@@ -189,12 +205,7 @@ def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=
   if not 0 <= ref < len(train_frames):
     raise InputError(scene.root, f"--reference {ref} out of range (scene has {len(train_frames)} training frames)")
   split = load_split(scene, "train", color_space="linear")
-  ids = split.illumination_ids
-  if scene.lit_alike():
-    reason = f"all {len(ids)} training frames carry illumination id {ids[0]!r}"
-  else:
-    alike, stats = (measured_lit_alike(split.images, split.masks) if None in ids else (False, {}))
-    reason = f"measured consistency test passed ({stats})" if alike else None
+  reason = skip_reason(scene, split)
   if reason:
     log(f"relight: skipped: inputs already lit alike: {reason}; copying {scene.root} to {out_dir}")
     with atomic_dir(out_dir) as tmp:

@@ -6,23 +6,12 @@ import pytest
 
 from eval import cameras, imageio, importers, scene as scene_lib
 from eval.errors import InputError
-
-
-def _nerf_synthetic(root, n=3, w=20, h=16, angle=0.8):
-  rng = np.random.default_rng(0)
-  for split in ("train", "test"):
-    (root / split).mkdir(parents=True)
-    frames = []
-    for k in range(n):
-      c2w = cameras.look_at(rng.normal(size=3) * 2 + [0, 0, 3], [0, 0, 0])
-      imageio.write_png(root / split / f"r_{k}.png", rng.random((h, w, 4)))
-      frames.append({"file_path": f"./{split}/r_{k}", "rotation": 0.0, "transform_matrix": c2w.tolist()})
-    (root / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": angle, "frames": frames}))
+from nerf_synthetic_folder import write_nerf_synthetic
 
 
 def test_nerf_synthetic_import_export_roundtrip(tmp_path):
   src = tmp_path / "lego"
-  _nerf_synthetic(src)
+  write_nerf_synthetic(src)
   scene = importers.import_nerf_synthetic(src, tmp_path / "out")
   scene = scene_lib.load_scene(tmp_path / "out", require_test=True)
   assert len(scene.frames_in("train")) == 3 and scene.reference.name == "train_000"
@@ -37,6 +26,33 @@ def test_nerf_synthetic_import_export_roundtrip(tmp_path):
   assert meta["camera_angle_x"] == pytest.approx(0.8)
   for a, b in zip(meta["frames"], orig["frames"]):
     np.testing.assert_allclose(a["transform_matrix"], b["transform_matrix"], atol=1e-12)
+
+
+def test_nerf_synthetic_illumination_ids_are_read_or_unknown(tmp_path):
+  # Without the per-frame key nothing says how the frames were lit: unknown, not "alike".
+  write_nerf_synthetic(tmp_path / "plain")
+  plain = scene_lib.load_scene(importers.import_nerf_synthetic(tmp_path / "plain").root)
+  assert plain.illumination_ids("train") == [None] * 3 and plain.illumination_ids("test") == [None] * 3
+  assert plain.illuminations == {} and not plain.lit_alike()
+  # With it, each frame gets its own id (integers as strings); test frames without one stay unknown.
+  write_nerf_synthetic(tmp_path / "keyed", illumination=["sun", "sun", 7])
+  keyed = scene_lib.load_scene(importers.import_nerf_synthetic(tmp_path / "keyed").root)
+  assert keyed.illumination_ids("train") == ["sun", "sun", "7"] and keyed.illumination_ids("test") == [None] * 3
+  assert sorted(keyed.illuminations) == ["7", "sun"] and not keyed.lit_alike()
+  importers.export_nerf_synthetic(keyed, tmp_path / "keyed_export")
+  frames = json.loads((tmp_path / "keyed_export" / "transforms_train.json").read_text())["frames"]
+  assert [f["illumination"] for f in frames] == ["sun", "sun", "7"]
+  test_frames = json.loads((tmp_path / "keyed_export" / "transforms_test.json").read_text())["frames"]
+  assert all("illumination" not in f for f in test_frames)
+  write_nerf_synthetic(tmp_path / "alike", illumination=["studio"] * 3)
+  assert importers.import_nerf_synthetic(tmp_path / "alike").lit_alike()
+
+
+@pytest.mark.parametrize("bad", [["a", "", "b"], ["a", ["b"], "c"], ["a", True, "c"]])
+def test_nerf_synthetic_bad_illumination_names_file_and_frame(tmp_path, bad):
+  write_nerf_synthetic(tmp_path / "bad", illumination=bad)
+  with pytest.raises(InputError, match=r"transforms_train\.json: frame 1: 'illumination' must be"):
+    importers.import_nerf_synthetic(tmp_path / "bad")
 
 
 def _navi(root, n=4, h=12, w=16, focal=20.0):
@@ -97,6 +113,6 @@ def test_navi_downscale_and_errors(tmp_path):
 
 def test_cli(tmp_path):
   src = tmp_path / "ship"
-  _nerf_synthetic(src, n=2)
+  write_nerf_synthetic(src, n=2)
   importers.main(["nerf-synthetic", str(src), "--out", str(tmp_path / "o")])
   assert (tmp_path / "o" / "scene.json").exists()

@@ -4,9 +4,11 @@ import numpy as np
 import pytest
 
 import train_standin
+from eval.importers import import_nerf_synthetic
 from eval.scene import load_scene, load_split
 from eval.toy_scene import write_toy_scene
 from relight import cli, train
+from nerf_synthetic_folder import write_nerf_synthetic
 
 train_standin.install()
 
@@ -74,6 +76,34 @@ def test_measured_consistency_test():
   darker = same.copy()
   darker[1] *= 0.5
   assert not cli.measured_lit_alike(darker, None)[0]
+
+
+def _imported_nerf_synthetic(root, lights, illumination=None):
+  """One textured disc (alpha its mask) seen under each light's RGB factor, imported."""
+  rng = np.random.default_rng(1)
+  yy, xx = np.mgrid[:16, :16] + 0.5
+  alpha = (np.hypot(xx - 8, yy - 8) < 6).astype(float)[..., None]
+  albedo = rng.uniform(0.3, 0.7, (16, 16, 3))
+  images = [np.concatenate([albedo * np.asarray(rgb), alpha], -1) for rgb in lights]
+  write_nerf_synthetic(root, n=len(lights), w=16, h=16, images=images, illumination=illumination)
+  scene = load_scene(import_nerf_synthetic(root).root)
+  return scene, load_split(scene, "train", color_space="linear")
+
+
+def test_skip_decision_trusts_known_ids_and_measures_unknown(tmp_path):
+  varied = [(1.0, 1.0, 1.0), (1.0, 0.75, 0.5), (0.5, 0.75, 1.0), (0.4, 0.4, 0.4)]  # white, warm, cool, dim
+  alike = [(0.9, 0.8, 0.7)] * 4
+  # No per-frame ids in the transforms: unknown, so the measurement decides.
+  scene, split = _imported_nerf_synthetic(tmp_path / "varied", varied)
+  assert split.illumination_ids == [None] * 4
+  assert cli.skip_reason(scene, split) is None  # visibly differently lit: relit
+  scene, split = _imported_nerf_synthetic(tmp_path / "alike", alike)
+  assert "measured consistency test passed" in cli.skip_reason(scene, split)
+  # Known ids are trusted: one id on every frame is skipped, several ids are relit.
+  scene, split = _imported_nerf_synthetic(tmp_path / "one_id", varied, illumination=["lamp"] * 4)
+  assert "illumination id 'lamp'" in cli.skip_reason(scene, split)
+  scene, split = _imported_nerf_synthetic(tmp_path / "two_ids", alike, illumination=["a", "a", "b", "b"])
+  assert cli.skip_reason(scene, split) is None
 
 
 def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
