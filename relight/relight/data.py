@@ -90,7 +90,15 @@ def load_scene_arrays(path, image_size: int, target_set: str = "relit_gt") -> Sc
   inputs = load_split(scene, "train", color_space="srgb")
   targets = load_split(scene, "train", image_set=target_set, color_space="srgb")
   factor = image_size / inputs.width
-  to_unit = lambda x: np.clip(box_downsample(x, image_size), 0.0, 1.0) * 2.0 - 1.0
+
+  def to_unit(images):
+    try:
+      small = box_downsample(images, image_size)
+    except ValueError as e:  # e.g. a training set rendered smaller than the trainer's image_size
+      raise InputError(scene.root, f"{e}: render the training set at {image_size} px or a multiple "
+                                   "(datagen SceneConfig.resolution), or lower train.image_size") from None
+    return np.clip(small, 0.0, 1.0) * 2.0 - 1.0
+
   return SceneArrays(
       inputs=to_unit(inputs.images).astype(np.float32),
       targets=to_unit(targets.images).astype(np.float32),
