@@ -4,10 +4,13 @@ Everything is written to a temporary sibling and moved into place with
 os.replace (atomic on POSIX within one filesystem).
 """
 import contextlib
+import json
 import os
 import shutil
 import tempfile
 from pathlib import Path
+
+from eval.errors import InputError
 
 
 def _umask() -> int:
@@ -51,22 +54,66 @@ def atomic_write_text(path, text: str) -> None:
   atomic_write_bytes(path, text.encode("utf-8"))
 
 
-@contextlib.contextmanager
-def atomic_dir(path):
-  """Yields a temporary folder beside `path`; renames it onto `path` on success.
+def _check_parents(path: Path) -> None:
+  for parent in path.parents:
+    if parent.exists():
+      if not parent.is_dir():
+        raise InputError(parent, f"is a file, so {path} cannot be created under it")
+      if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(parent, f"folder is not writable, so {path} cannot be created")
+      return
 
-  An existing `path` is replaced whole. Used for outputs made of many files
-  (a results folder, a scene) that must appear complete or not at all.
+
+def check_output_file(path) -> None:
+  """Refuses an output file path that is a folder or lies under a file; call before the work."""
+  path = Path(path)
+  if path.is_dir():
+    raise InputError(path, "output path is a folder; give a file name")
+  _check_parents(path)
+
+
+def check_output_dir(path, marker: str, overwrite: bool = False) -> None:
+  """Refuses an output folder we may not replace; call before any expensive work.
+
+  `path` may be replaced when it does not exist, is an empty folder, is a
+  finished output of the same command (holds `marker`, which that command
+  writes last), or when overwrite is set. Anything else (a folder of someone
+  else's files, an unfinished one, a regular file) raises InputError naming it:
+  we never delete what we did not write.
   """
   path = Path(path)
+  if not os.path.lexists(path):
+    _check_parents(path)
+    return
+  if not path.is_dir() or path.is_symlink():
+    raise InputError(path, "output path exists and is not a folder; choose another --out")
+  if overwrite or (path / marker).is_file() or not any(path.iterdir()):
+    return
+  raise InputError(path, f"output folder exists and is not a finished output of this command "
+                         f"(no {marker}); choose another --out, or pass --overwrite to replace it")
+
+
+@contextlib.contextmanager
+def atomic_dir(path, marker: str, marker_data: dict | None = None, *, overwrite: bool = False):
+  """Yields a temporary folder beside `path`; renames it onto `path` on success.
+
+  Used for outputs made of many files (a results folder, a scene) that must
+  appear complete or not at all. `marker` (JSON of `marker_data`) is written
+  last inside the folder: it marks a finished output of this command, which a
+  rerun may replace; any other existing `path` is refused (check_output_dir)
+  unless overwrite is set.
+  """
+  path = Path(path)
+  check_output_dir(path, marker, overwrite)
   path.parent.mkdir(parents=True, exist_ok=True)
   tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
   try:
     yield tmp
+    atomic_write_text(tmp / marker, json.dumps(marker_data or {}, indent=1, sort_keys=True))
+    check_output_dir(path, marker, overwrite)  # appeared while we worked?
     if path.exists():
-      old = path.with_name(f".{path.name}.old")
-      shutil.rmtree(old, ignore_errors=True)
-      os.replace(path, old)
+      old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+      os.replace(path, old / path.name)
       os.replace(tmp, path)
       shutil.rmtree(old, ignore_errors=True)
     else:

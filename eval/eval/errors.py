@@ -1,5 +1,8 @@
-"""One error type for bad input, so every stage reports it the same way."""
+"""One error type for bad input, so every stage reports it the same way; and the
+few helpers every command line uses to turn bad input into one line, no traceback."""
+import argparse
 import os
+import sys
 
 
 class InputError(ValueError):
@@ -12,3 +15,44 @@ class InputError(ValueError):
     self.path = os.fspath(path) if path is not None else "<input>"
     self.problem = problem
     super().__init__(f"{self.path}: {problem}")
+
+
+def from_os_error(err: OSError) -> InputError | None:
+  """An OSError that names a file (unwritable --out, a file where a folder must be)
+  as an InputError; None for one that names no file (a real bug, keep its traceback)."""
+  if err.filename is None:
+    return None
+  return InputError(err.filename, err.strerror or type(err).__name__)
+
+
+def run_cli(action) -> int:
+  """Runs action() of a command line; bad input becomes one line on stderr and exit 2.
+
+  action returns the exit code (None for 0).
+  """
+  try:
+    return action() or 0
+  except InputError as err:
+    print(f"error: {err}", file=sys.stderr)
+  except OSError as err:
+    as_input = from_os_error(err)
+    if as_input is None:
+      raise
+    print(f"error: {as_input}", file=sys.stderr)
+  return 2
+
+
+def int_at_least(minimum: int):
+  """argparse type: an int >= minimum (argparse puts the flag's name before our message)."""
+
+  def parse(text: str) -> int:
+    try:
+      value = int(text)
+    except ValueError:
+      raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < minimum:
+      raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+    return value
+
+  parse.__name__ = f"integer >= {minimum}"
+  return parse
