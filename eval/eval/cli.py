@@ -28,8 +28,9 @@ from eval import imageio
 from eval import protocol as protocol_lib
 from eval import scene as scene_lib
 from eval import tables
-from eval.atomic import atomic_write_bytes, atomic_write_text
-from eval.errors import InputError
+from eval.atomic import atomic_write_bytes, atomic_write_text, check_output_dir
+from eval.errors import InputError, run_cli
+from eval.gin_files import parse_gin
 
 RESULTS_FORMAT = "mvrelight-eval-results"
 RESULTS_VERSION = 1
@@ -196,34 +197,33 @@ def build_parser():
 
 def main(argv=None) -> int:
   args = build_parser().parse_args(argv)
+  return run_cli(lambda: _run(args))
+
+
+def _run(args) -> int:
   # A fresh config per call (main() also runs in-process from tests and other stages); gin
   # files may `include` paths relative to the checkout root.
-  gin.clear_config()
-  gin.add_config_file_search_path(str(Path(__file__).resolve().parents[2]))
-  gin.parse_config_files_and_bindings(args.gin_file, args.gin_param, finalize_config=False)
-  try:
-    if args.combine:
-      if args.scene or args.pred:
-        raise InputError(args.out, "--combine takes results files, not --scene/--pred")
-      results = [load_results(p) for p in args.combine]
-      files = table_files(results)
-    else:
-      if args.scene is None or not args.pred:
-        raise InputError(args.out, "give --scene and at least one --pred METHOD=DIR")
-      overrides = {k: v for k, v in (("name", args.protocol), ("align", args.align),
-                                     ("lpips_net", args.lpips)) if v is not None}
-      protocol = protocol_lib.make_protocol(**overrides)
-      images = {} if args.grid else None
-      results = evaluate_scene(args.scene, args.pred, protocol, images)
-      files = table_files([results])
-      if args.grid:
-        files["grid.png"] = error_grid(images["gt"], images["preds"], images["names"])
-      files["results.json"] = json.dumps(results, indent=1) + "\n"
-    files["config.gin"] = gin.operative_config_str()
-    write_outputs(args.out, files)
-  except InputError as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 2
+  parse_gin(args.gin_file, args.gin_param, search_root=Path(__file__).resolve().parents[2])
+  check_output_dir(args.out, "results.json", overwrite=True)  # a file in the way, an unwritable parent
+  if args.combine:
+    if args.scene or args.pred:
+      raise InputError(args.out, "--combine takes results files, not --scene/--pred")
+    results = [load_results(p) for p in args.combine]
+    files = table_files(results)
+  else:
+    if args.scene is None or not args.pred:
+      raise InputError(args.out, "give --scene and at least one --pred METHOD=DIR")
+    overrides = {k: v for k, v in (("name", args.protocol), ("align", args.align),
+                                   ("lpips_net", args.lpips)) if v is not None}
+    protocol = protocol_lib.make_protocol(**overrides)
+    images = {} if args.grid else None
+    results = evaluate_scene(args.scene, args.pred, protocol, images)
+    files = table_files([results])
+    if args.grid:
+      files["grid.png"] = error_grid(images["gt"], images["preds"], images["names"])
+    files["results.json"] = json.dumps(results, indent=1) + "\n"
+  files["config.gin"] = gin.operative_config_str()
+  write_outputs(args.out, files)
   print(files["table.md"])
   return 0
 

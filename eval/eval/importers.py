@@ -12,13 +12,17 @@
 Importers write only `scene.json` (images stay where they are, referenced by
 relative path) unless `downscale` > 1, which writes area-averaged copies.
 
-CLI: python -m eval.importers {nerf-synthetic,navi} SRC --out DIR [--downscale K]
+An existing OUT/scene.json is replaced only when this importer wrote it (its
+provenance says so: a rerun), or with overwrite / --overwrite.
+
+CLI: python -m eval.importers {nerf-synthetic,navi} SRC --out DIR [--downscale K] [--overwrite]
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,8 +30,9 @@ import numpy as np
 from eval import cameras
 from eval import imageio
 from eval.atomic import atomic_write_text
-from eval.errors import InputError
-from eval.scene import Bounds, Frame, Intrinsics, Scene, save_scene, set_default_reference, load_scene
+from eval.atomic import check_output_dir
+from eval.errors import InputError, int_at_least, run_cli
+from eval.scene import SCENE_FILE, Bounds, Frame, Intrinsics, Scene, save_scene, set_default_reference, load_scene
 
 
 def _read_json(path: Path):
@@ -37,6 +42,21 @@ def _read_json(path: Path):
     return json.loads(path.read_text())
   except (OSError, json.JSONDecodeError) as e:
     raise InputError(path, f"cannot parse JSON ({e})") from None
+
+
+def check_out(out: Path, importer: str, overwrite: bool = False) -> None:
+  """Refuses an `out` whose scene.json another tool (or person) wrote, unless overwrite."""
+  check_output_dir(out, SCENE_FILE, overwrite=True)  # a file in the way, an unwritable parent
+  scene_file = out / SCENE_FILE
+  if overwrite or not scene_file.exists():
+    return
+  try:
+    written_by = json.loads(scene_file.read_text()).get("provenance", {}).get("importer")
+  except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+    written_by = None
+  if written_by != importer:
+    raise InputError(scene_file, f"exists and was not written by the {importer} importer; "
+                                 "choose another --out, or pass --overwrite to replace it")
 
 
 def _rel(path: Path, root: Path) -> str:
@@ -74,31 +94,42 @@ def _downscaled(src: Path, out_root: Path, subdir: str, factor: int) -> Path:
   return dst
 
 
-def import_nerf_synthetic(src, out=None, *, splits=("train", "test"), reference: int = 0) -> Scene:
+def import_nerf_synthetic(src, out=None, *, splits=("train", "test"), reference: int = 0,
+                          overwrite: bool = False) -> Scene:
   """Imports a NeRF-synthetic scene folder; writes out/scene.json (out defaults to src)."""
   src = Path(src)
   out = Path(out) if out is not None else src
+  check_out(out, "nerf_synthetic", overwrite)
   frames = []
   for split in splits:
     meta_path = src / f"transforms_{split}.json"
     meta = _read_json(meta_path)
-    if "camera_angle_x" not in meta or "frames" not in meta:
-      raise InputError(meta_path, "missing 'camera_angle_x' or 'frames'")
+    if not isinstance(meta, dict) or "camera_angle_x" not in meta or not isinstance(meta.get("frames"), list):
+      raise InputError(meta_path, "missing 'camera_angle_x' or a 'frames' list")
+    try:
+      angle = float(meta["camera_angle_x"])
+    except (TypeError, ValueError):
+      raise InputError(meta_path, f"camera_angle_x is not a number: {meta['camera_angle_x']!r}") from None
+    if not 0 < angle < np.pi:
+      raise InputError(meta_path, f"camera_angle_x must be in (0, pi) radians, got {angle}")
     for k, raw in enumerate(meta["frames"]):
-      rel = raw["file_path"]
+      try:
+        rel = str(raw["file_path"])
+        c2w = np.asarray(raw["transform_matrix"], np.float64)
+      except (KeyError, TypeError, ValueError) as e:
+        raise InputError(meta_path, f"frame {k} is malformed ({type(e).__name__}: {e})") from None
       image = (src / rel).resolve() if Path(rel).suffix else (src / (rel + ".png")).resolve()
       if not image.exists():
         raise InputError(image, f"image of {meta_path.name} frame {k} does not exist")
       h, w = imageio.image_size(image)
-      c2w = np.asarray(raw["transform_matrix"], np.float64)
       problem = cameras.pose_problem(c2w)
       if problem:
         raise InputError(meta_path, f"frame {k}: {problem}")
       frames.append(Frame(
           name=f"{split}_{k:03d}", image=_rel(image, out), split=split, color_space="srgb",
-          mask="alpha", intrinsics=Intrinsics.from_fov(float(meta["camera_angle_x"]), w, h),
+          mask="alpha", intrinsics=Intrinsics.from_fov(angle, w, h),
           camera_to_world=c2w, illumination="original"))
-  set_default_reference(frames, reference)
+  set_default_reference(frames, reference, src / f"transforms_{splits[0]}.json")
   scene = Scene(root=out, name=src.name, frames=frames,
                 bounds=_bounds_from_cameras([f.camera_to_world for f in frames]),
                 provenance={"importer": "nerf_synthetic", "source": str(src)},
@@ -127,10 +158,11 @@ def export_nerf_synthetic(scene: Scene, out) -> None:
     atomic_write_text(out / f"transforms_{split}.json", json.dumps(meta, indent=1))
 
 
-def import_navi(src, out=None, *, reference: int = 0, downscale: int = 1) -> Scene:
+def import_navi(src, out=None, *, reference: int = 0, downscale: int = 1, overwrite: bool = False) -> Scene:
   """Imports one NAVI scene folder (e.g. `<object>/wild_set`); writes out/scene.json."""
   src = Path(src)
   out = Path(out) if out is not None else src
+  check_out(out, "navi", overwrite)
   ann_path = src / "annotations.json"
   annotations = _read_json(ann_path)
   if not isinstance(annotations, list) or not annotations:
@@ -142,8 +174,9 @@ def import_navi(src, out=None, *, reference: int = 0, downscale: int = 1) -> Sce
       q, t, focal = ann["camera"]["q"], ann["camera"]["t"], float(ann["camera"]["focal_length"])
       h, w = (int(v) for v in ann["image_size"])
       filename = ann["filename"]
+      q, t = np.asarray(q, np.float64).reshape(4), np.asarray(t, np.float64).reshape(3)
     except (KeyError, TypeError, ValueError) as e:
-      raise InputError(ann_path, f"annotation {k} is malformed ({e})") from None
+      raise InputError(ann_path, f"annotation {k} is malformed ({type(e).__name__}: {e})") from None
     if not (np.all(np.isfinite(q)) and np.all(np.isfinite(t))) or np.linalg.norm(q) < 1e-8:
       raise InputError(ann_path, f"annotation {k} ({filename}): camera q/t are not finite or q is zero")
     image = src / "images" / filename
@@ -155,22 +188,22 @@ def import_navi(src, out=None, *, reference: int = 0, downscale: int = 1) -> Sce
       raise InputError(image, f"image is {size[1]}x{size[0]} but annotations.json says {w}x{h}")
     if not mask.exists():
       raise InputError(mask, f"mask of annotation {k} does not exist")
-    scale = 1
-    if downscale > 1:
-      image = _downscaled(image, out, f"images_{downscale}", downscale)
-      mask = _downscaled(mask, out, f"masks_{downscale}", downscale)
-      scale = downscale
-      h, w = h // downscale, w // downscale
     split = {"train": "train", "val": "test", "test": "test"}.get(ann.get("split", "train"))
     if split is None:
       raise InputError(ann_path, f"annotation {k}: unknown split {ann.get('split')!r}")
     illum = f"{src.name}/{Path(filename).stem}" if wild else str(ann.get("scene_name", src.name))
-    f = focal / scale
+    f, h, w = focal / downscale, h // downscale, w // downscale
     frames.append(Frame(
-        name=Path(filename).stem, image=_rel(image.resolve(), out.resolve()), mask=_rel(mask.resolve(), out.resolve()),
+        name=Path(filename).stem, image=str(image), mask=str(mask),
         split=split, color_space="srgb", intrinsics=Intrinsics(f, f, w / 2.0, h / 2.0, w, h),
         camera_to_world=cameras.world_to_camera_cv_to_c2w(q, t), illumination=illum))
-  set_default_reference(frames, reference)
+  set_default_reference(frames, reference, ann_path)
+  for frame in frames:  # every check passed: only now write anything
+    image, mask = Path(frame.image), Path(frame.mask)
+    if downscale > 1:
+      image = _downscaled(image, out, f"images_{downscale}", downscale)
+      mask = _downscaled(mask, out, f"masks_{downscale}", downscale)
+    frame.image, frame.mask = _rel(image.resolve(), out.resolve()), _rel(mask.resolve(), out.resolve())
   scene = Scene(root=out, name=f"{src.parent.name}/{src.name}", frames=frames,
                 bounds=_bounds_from_cameras([f.camera_to_world for f in frames]),
                 provenance={"importer": "navi", "source": str(src), "downscale": downscale},
@@ -179,21 +212,33 @@ def import_navi(src, out=None, *, reference: int = 0, downscale: int = 1) -> Sce
   return scene
 
 
-def main(argv=None) -> None:
-  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def main(argv=None) -> int:
+  parser = argparse.ArgumentParser(prog="python -m eval.importers", description=__doc__.split("\n\n")[0])
   parser.add_argument("layout", choices=["nerf-synthetic", "navi"])
   parser.add_argument("src", type=Path)
   parser.add_argument("--out", type=Path, default=None, help="scene folder to write (default: SRC)")
-  parser.add_argument("--reference", type=int, default=0, help="index of the reference training frame")
-  parser.add_argument("--downscale", type=int, default=1, help="NAVI: write images downscaled by this factor")
+  parser.add_argument("--overwrite", action="store_true",
+                      help="replace an OUT/scene.json that this importer did not write")
+  parser.add_argument("--reference", type=int_at_least(0), default=0, help="index of the reference training frame")
+  parser.add_argument("--downscale", type=int_at_least(1), default=1,
+                      help="NAVI: write images downscaled by this factor")
   args = parser.parse_args(argv)
+  if args.layout == "nerf-synthetic" and args.downscale != 1:
+    parser.error("argument --downscale: only the navi layout can be downscaled")
+  return run_cli(lambda: _import(args))
+
+
+def _import(args) -> None:
+  if not args.src.is_dir():
+    raise InputError(args.src, "source folder does not exist")
   if args.layout == "nerf-synthetic":
-    scene = import_nerf_synthetic(args.src, args.out, reference=args.reference)
+    scene = import_nerf_synthetic(args.src, args.out, reference=args.reference, overwrite=args.overwrite)
   else:
-    scene = import_navi(args.src, args.out, reference=args.reference, downscale=args.downscale)
+    scene = import_navi(args.src, args.out, reference=args.reference, downscale=args.downscale,
+                        overwrite=args.overwrite)
   load_scene(scene.root)  # re-read what we wrote, with file checks
   print(f"wrote {scene.root / 'scene.json'}: {len(scene.frames_in('train'))} train, {len(scene.frames_in('test'))} test frames")
 
 
 if __name__ == "__main__":
-  main()
+  sys.exit(main())

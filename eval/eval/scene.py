@@ -173,9 +173,13 @@ def _frame_to_dict(frame: Frame) -> dict:
   return d
 
 
-def set_default_reference(frames: list[Frame], index: int = 0) -> None:
-  """Flags training frame `index` (default: the first) as the reference if none is."""
+def set_default_reference(frames: list[Frame], index: int = 0, where=None) -> None:
+  """Flags training frame `index` (default: the first) as the reference if none is.
+
+  An index outside the training frames is an InputError naming `where` (the source file)."""
   train = [f for f in frames if f.split == "train"]
+  if train and not 0 <= index < len(train):
+    raise InputError(where, f"--reference {index} is out of range: {len(train)} training frames")
   if train and not any(f.is_reference for f in train):
     train[index].is_reference = True
 
