@@ -44,11 +44,11 @@ def _min_time(fn, repeats: int) -> tuple[float, object]:
 
 
 def setup(size: int, variant: str | None):
-  from datagen import builtins, cameras, envmaps
+  from datagen import assets, cameras, envmaps
   from datagen.render import Renderer
   from eval import cameras as eval_cameras
   renderer = Renderer(variant)
-  asset = builtins.shiny_demo_asset()
+  asset = assets.shiny_demo_asset()
   env = envmaps.studio(np.random.default_rng(1), 64)
   intr = cameras.intrinsics_for(cameras.fov_to_fill(3.0), size)
   c2w = eval_cameras.look_at([2.2, -1.6, 1.2], [0, 0, 0])
@@ -98,12 +98,12 @@ def overhead(size, spp, repeats, variant=None):
 
 
 def images_per_second(layouts, variant=None):
-  from datagen import builtins
+  from datagen import assets
   from datagen.config import SceneConfig
   from datagen.scene_writer import write_scene
   from datagen.render import Renderer
   renderer = Renderer(variant)
-  asset = builtins.shiny_demo_asset()
+  asset = assets.shiny_demo_asset()
   out = []
   with tempfile.TemporaryDirectory() as tmp:
     for name, fields in layouts:

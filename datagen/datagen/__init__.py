@@ -15,15 +15,16 @@ def render_scene(config_or_gin_file, out_dir, seed: int = 0, *, renderer=None, p
 
 
 def builtin_scene(name: str = "shiny_demo", out_dir=None, size: int = 64, *, seed: int = 0, renderer=None,
-                  progress: bool = False, **overrides):
+                  progress: bool = False, overwrite: bool = False, **overrides):
   """Renders a named built-in scene ("shiny_demo": the README demo; "mirror_sphere":
-  a perfect-mirror unit sphere under one known studio map, every frame lit alike)."""
-  from datagen.builtins import builtin_asset, builtin_config  # noqa: PLC0415
+  a perfect-mirror unit sphere under one known studio map, every frame lit alike).
+  An existing out_dir that is not a finished datagen scene is refused unless overwrite."""
+  from datagen.builtins import builtin_config  # noqa: PLC0415
   from datagen.scene_writer import write_scene  # noqa: PLC0415
   if out_dir is None:
     raise ValueError("builtin_scene needs out_dir")
   cfg = builtin_config(name, size, **overrides)
-  return write_scene(cfg, out_dir, seed, renderer=renderer, asset=builtin_asset(name), progress=progress)
+  return write_scene(cfg, out_dir, seed, renderer=renderer, progress=progress, overwrite=overwrite)
 
 
 def render_dataset(config, out_dir, shard: int = 0, num_shards: int = 1, **kwargs):

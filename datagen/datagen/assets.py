@@ -235,17 +235,17 @@ def load_mesh(path, normalise_to: float | None = 1.0) -> Asset:
   for k, (geom, transform) in enumerate(geoms):
     v = np.asarray(geom.vertices, np.float64) @ transform[:3, :3].T + transform[:3, 3]
     uvs = getattr(geom.visual, "uv", None) if getattr(geom.visual, "kind", None) == "texture" else None
-    material = _material_from_trimesh(geom)
+    where = f"{path} (part {k})" if len(geoms) > 1 else path
+    material = _material_from_trimesh(geom, where)
     if material.texture is not None and uvs is None:
       material = dataclasses.replace(material, texture=None)
-    where = f"{path} (part {k})" if len(geoms) > 1 else path
     v, f, uvs, smooth = clean_part(v, geom.faces, where, uvs)
     parts.append(Part(material=material, vertices=v, faces=f, uvs=uvs, smooth=smooth))
   asset = Asset(name=path.stem, parts=parts, source=str(path))
   return normalise(asset, normalise_to) if normalise_to else asset
 
 
-def _material_from_trimesh(geom) -> mat.Material:
+def _material_from_trimesh(geom, where) -> mat.Material:
   visual = geom.visual
   material = getattr(visual, "material", None)
   if material is None:
@@ -255,8 +255,9 @@ def _material_from_trimesh(geom) -> mat.Material:
     return mat.Material("diffuse", (0.6, 0.6, 0.6))
   try:
     pbr = material.to_pbr() if hasattr(material, "to_pbr") else material
-  except Exception:  # noqa: BLE001
-    return mat.Material("diffuse", (0.6, 0.6, 0.6))
+  except Exception as e:  # noqa: BLE001  (trimesh raises many types for bad materials)
+    # A grey stand-in would silently render another object than the user's.
+    raise InputError(where, f"cannot convert the mesh's material to PBR ({type(e).__name__}: {e})") from None
   factor = getattr(pbr, "baseColorFactor", None)
   base = np.asarray(factor if factor is not None else [255, 255, 255, 255], np.float64)[:3]
   base = base / 255.0 if base.max() > 1.0 else base
@@ -381,14 +382,39 @@ def sphere_asset(material: mat.Material, radius: float = 1.0, name: str = "spher
   return Asset(name=name, parts=[Part(material=material, sphere=((0.0, 0.0, 0.0), float(radius)))], source="analytic")
 
 
+def shiny_demo_asset() -> Asset:
+  """A glossy red bumpy blob with a smooth gold torus around it (fixed, no seed)."""
+  rng = np.random.default_rng(20250101)
+  blob_v, blob_f, _ = _shape_mesh("bumpy", rng)
+  torus_v, torus_f, _ = _shape_mesh("torus", rng)
+  tilt = np.radians(25.0)
+  rot = np.array([[1, 0, 0], [0, np.cos(tilt), -np.sin(tilt)], [0, np.sin(tilt), np.cos(tilt)]])
+  parts = [
+      Part(mat.Material("plastic", (0.6, 0.08, 0.05), roughness=0.05), vertices=blob_v * 0.62, faces=blob_f),
+      Part(mat.Material("conductor", (1, 1, 1), roughness=0.02, conductor="Au"),
+           vertices=torus_v @ rot.T * 1.05, faces=torus_f),
+  ]
+  return normalise(Asset("shiny_demo", parts, source="builtin:shiny_demo"))
+
+
+BUILTIN_ASSETS = {"shiny_demo": shiny_demo_asset}
+
+
+def builtin_asset(name: str) -> Asset:
+  """The object of a built-in scene (datagen.builtins), spec "builtin:<name>"."""
+  if name not in BUILTIN_ASSETS:
+    raise InputError(f"builtin:{name}", f"unknown built-in asset; choose from {sorted(BUILTIN_ASSETS)}")
+  return BUILTIN_ASSETS[name]()
+
+
 def resolve(spec: str, seed: int = 0) -> Asset:
-  """An asset from a spec string: "procedural[:<index>[:<shape>]]", "sphere", or a mesh path."""
+  """An asset from a spec string: "procedural[:<index>[:<shape>]]", "builtin:<name>", "sphere",
+  "mirror_sphere" or a mesh path."""
   if spec.startswith("procedural"):
     bits = spec.split(":")
     index = int(bits[1]) if len(bits) > 1 and bits[1] else seed
     return procedural_asset(index, bits[2] if len(bits) > 2 else None)
   if spec.startswith("builtin:"):
-    from datagen.builtins import builtin_asset  # noqa: PLC0415
     return builtin_asset(spec.split(":", 1)[1])
   if spec == "sphere":
     return sphere_asset(mat.Material("diffuse", (0.7, 0.7, 0.7)))

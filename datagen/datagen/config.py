@@ -84,17 +84,17 @@ class DatasetConfig:
 
 def from_gin(path=None, bindings=(), kind=SceneConfig, with_text: bool = False):
   """Parses gin files (a path or a list) and bindings, returns kind() (and the
-  resolved config text if with_text) and clears gin state."""
+  resolved config text if with_text) and clears gin state. Bad files, bindings
+  or values raise InputError naming the file (or --gin_param)."""
+  from eval.gin_files import bad_value, parse_gin  # noqa: PLC0415
   paths = [] if path is None else [str(p) for p in (path if isinstance(path, (list, tuple)) else [path])]
-  for p in paths:
-    if not Path(p).exists():
-      from eval.errors import InputError  # noqa: PLC0415
-      raise InputError(p, "gin config file does not exist")
   with gin.unlock_config():
-    gin.clear_config()
     try:
-      gin.parse_config_files_and_bindings(paths, list(bindings))
-      out = DatasetConfig(scene=SceneConfig()) if kind is DatasetConfig else kind()
+      parse_gin(paths, bindings)
+      try:
+        out = DatasetConfig(scene=SceneConfig()) if kind is DatasetConfig else kind()
+      except (ValueError, TypeError) as e:
+        raise bad_value(e, paths) from None
       text = gin.config_str()
     finally:
       gin.clear_config()

@@ -76,7 +76,7 @@ def _check_or_write_config(root: Path, cfg: DatasetConfig) -> None:
 
 
 def _clean_stale(scenes_dir: Path, sid: str) -> None:
-  for stale in list(scenes_dir.glob(f".{sid}.*.tmp")) + [scenes_dir / f".{sid}.old"]:
+  for stale in list(scenes_dir.glob(f".{sid}.*.tmp")) + list(scenes_dir.glob(f".{sid}.*.old")):
     if stale.exists():
       log.info("removing stale partial scene %s", stale)
       shutil.rmtree(stale, ignore_errors=True)

@@ -18,7 +18,6 @@ so a scene folder is complete or absent.
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 from pathlib import Path
 
@@ -30,7 +29,7 @@ from datagen import envmaps
 from datagen import files
 from datagen.config import LIGHT_KINDS, SceneConfig, coerce_scene_config
 from eval import imageio
-from eval.atomic import atomic_dir, atomic_write_text
+from eval.atomic import atomic_dir, check_output_dir
 from eval.errors import InputError
 from eval.scene import Bounds, Frame, Scene, save_scene
 
@@ -107,15 +106,18 @@ def _write_render(root: Path, sub: str, name: str, out, png_bits: int) -> tuple[
 
 
 def write_scene(config, out_dir, seed: int = 0, *, renderer=None, asset: assets_lib.Asset | None = None,
-                progress: bool = False, marker: dict | None = None, provenance_extra: dict | None = None) -> Scene:
+                progress: bool = False, marker: dict | None = None, provenance_extra: dict | None = None,
+                overwrite: bool = False) -> Scene:
   """Renders and writes a scene folder. Returns the (re-loaded-valid) Scene.
 
   config: a SceneConfig, dict, or gin file. seed: decides everything random
   (asset when config.asset_seed is None, poses, maps, sampler seeds).
-  marker: if given, written as COMPLETE_MARKER (JSON) last inside the folder.
+  marker: written as COMPLETE_MARKER (JSON) last inside the folder; it lets a
+  rerun replace the folder. Any other existing out_dir is refused unless overwrite.
   """
   cfg = coerce_scene_config(config)
   out_dir = Path(out_dir)
+  check_output_dir(out_dir, COMPLETE_MARKER, overwrite)  # before the renderer compiles
   seeds = _seeds(seed)
   if renderer is None:
     from datagen.render import Renderer  # noqa: PLC0415
@@ -162,7 +164,8 @@ def write_scene(config, out_dir, seed: int = 0, *, renderer=None, asset: assets_
   if progress:
     from tqdm import tqdm  # noqa: PLC0415
     bar = tqdm(total=len(order), desc=out_dir.name, unit="image", leave=False)
-  with atomic_dir(out_dir) as tmp:
+  with atomic_dir(out_dir, COMPLETE_MARKER, marker or {"generator": GENERATOR, "seed": int(seed)},
+                  overwrite=overwrite) as tmp:
     for light_id, env, info in zip(light_ids, maps, infos):
       envmaps.save_envmap(tmp / "lights" / f"{light_id}.exr", env)
     for kind, j in order:
@@ -210,8 +213,6 @@ def write_scene(config, out_dir, seed: int = 0, *, renderer=None, asset: assets_
                     **(provenance_extra or {})},
         illuminations={lid: {"map": f"lights/{lid}.exr", **info} for lid, info in zip(light_ids, infos)})
     save_scene(scene, tmp)
-    if marker is not None:
-      atomic_write_text(tmp / COMPLETE_MARKER, json.dumps(marker, indent=1, sort_keys=True))
   if bar is not None:
     bar.close()
   return scene
