@@ -25,6 +25,7 @@ import dataclasses
 import json
 import shutil
 import sys
+import zipfile
 from pathlib import Path
 
 import jax
@@ -33,14 +34,15 @@ import numpy as np
 from flax import nnx
 
 from eval import imageio
-from eval.atomic import atomic_dir, atomic_write_text
-from eval.errors import InputError
+from eval.atomic import atomic_dir, atomic_write_text, check_output_dir, check_output_file
+from eval.errors import InputError, int_at_least, run_cli
 from eval.scene import load_scene, load_split, save_scene
 from relight import data as data_lib
 from relight import train as train_lib
 
 EXPORT_FILE = "relight_export.json"
 PARAMS_FILE = "params.npz"
+RELIGHT_MARKER = "relight_complete.json"  # written last into a relit scene folder
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -94,24 +96,43 @@ def _read_run(run: Path):
   return {"unet": state["unet"]["ema"], "vae": state["vae"]["ema"]}, out["record"]
 
 
-def export(run, out) -> Path:
-  """Inference checkpoint (EMA weights + record) of a training run's latest step."""
+def export(run, out, *, overwrite: bool = False) -> Path:
+  """Inference checkpoint (EMA weights + record) of a training run's latest step.
+
+  The record (EXPORT_FILE) is written last: it marks a finished export, which a
+  rerun may replace; any other existing `out` is refused unless overwrite."""
+  check_output_dir(out, EXPORT_FILE, overwrite)
   params, record = _read_run(Path(run))
   if record.get("latent_scale") is None:
     raise InputError(run, "run has not reached a denoiser stage (no latent scale yet)")
-  with atomic_dir(out) as tmp:
+  with atomic_dir(out, EXPORT_FILE, record, overwrite=overwrite) as tmp:
     np.savez(tmp / PARAMS_FILE, **{f"unet{k}": v for k, v in _flat(params["unet"]).items()},
              **{f"vae{k}": v for k, v in _flat(params["vae"]).items()})
-    (tmp / EXPORT_FILE).write_text(json.dumps(record, indent=1))
   return Path(out)
+
+
+def _read_export(checkpoint: Path):
+  """(record, flat params) of an export folder; a damaged file is an InputError naming it."""
+  record_path, params_path = checkpoint / EXPORT_FILE, checkpoint / PARAMS_FILE
+  try:
+    record = json.loads(record_path.read_text())
+  except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    raise InputError(record_path, f"cannot read the export record ({type(e).__name__}: {e})") from None
+  if not isinstance(record, dict) or not {"unet_config", "vae_config", "image_size"} <= set(record):
+    raise InputError(record_path, "not an export record (needs unet_config, vae_config, image_size)")
+  try:
+    with np.load(params_path) as npz:
+      flat = {k: npz[k] for k in npz.files}
+  except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+    raise InputError(params_path, f"cannot read the exported parameters ({type(e).__name__}: {e})") from None
+  return record, flat
 
 
 def load_model(checkpoint) -> LoadedModel:
   checkpoint = Path(checkpoint)
   lib = train_lib.model_lib()
   if (checkpoint / EXPORT_FILE).exists():
-    record = json.loads((checkpoint / EXPORT_FILE).read_text())
-    flat = dict(np.load(checkpoint / PARAMS_FILE))
+    record, flat = _read_export(checkpoint)
     params = {"unet": {k[4:]: v for k, v in flat.items() if k.startswith("unet")},
               "vae": {k[3:]: v for k, v in flat.items() if k.startswith("vae")}}
   elif (checkpoint / "checkpoints").is_dir():
@@ -121,8 +142,11 @@ def load_model(checkpoint) -> LoadedModel:
     raise InputError(checkpoint, f"neither an export ({EXPORT_FILE}) nor a training run (checkpoints/)")
   if record.get("latent_scale") is None:
     raise InputError(checkpoint, "checkpoint has no latent scale (VAE stage only)")
-  unet_cfg = _config(lib.UNetConfig, record["unet_config"])
-  vae_cfg = _config(lib.VAEConfig, record["vae_config"])
+  try:
+    unet_cfg = _config(lib.UNetConfig, record["unet_config"])
+    vae_cfg = _config(lib.VAEConfig, record["vae_config"])
+  except (KeyError, TypeError, ValueError, AttributeError) as e:
+    raise InputError(checkpoint / EXPORT_FILE, f"bad model config in the record ({type(e).__name__}: {e})") from None
   models = []
   for name, make in (("unet", lambda: lib.MultiviewUNet(unet_cfg, rngs=nnx.Rngs(0))),
                      ("vae", lambda: lib.KLAutoencoder(vae_cfg, rngs=nnx.Rngs(0)))):
@@ -181,7 +205,7 @@ def _relight_group(model: LoadedModel, inputs, c2w, intrinsics, *, steps, guidan
 
 
 def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=None, steps=20,
-                  guidance=3.0, sampler="ddim", seed=0, progress=True, log=print) -> dict:
+                  guidance=3.0, sampler="ddim", seed=0, progress=True, log=print, overwrite=False) -> dict:
   """Relights scene_dir into out_dir (see module doc). Returns a summary dict."""
   scene = load_scene(scene_dir)
   train_frames = scene.frames_in("train")
@@ -197,7 +221,7 @@ def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=
     reason = f"measured consistency test passed ({stats})" if alike else None
   if reason:
     log(f"relight: skipped: inputs already lit alike: {reason}; copying {scene.root} to {out_dir}")
-    with atomic_dir(out_dir) as tmp:
+    with atomic_dir(out_dir, RELIGHT_MARKER, {"skipped": reason}, overwrite=overwrite) as tmp:
       shutil.copytree(scene.root, tmp, dirs_exist_ok=True)
     return {"skipped": True, "reason": reason, "groups": []}
 
@@ -223,7 +247,7 @@ def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=
     for k, v in enumerate(group[1:], start=1):
       relit[v] = out[k]
   ref_id = train_frames[ref].illumination
-  with atomic_dir(out_dir) as tmp:
+  with atomic_dir(out_dir, RELIGHT_MARKER, {"reference": ref, "groups": groups}, overwrite=overwrite) as tmp:
     shutil.copytree(scene.root, tmp, dirs_exist_ok=True)
     out_scene = load_scene(tmp, check_files=False)
     out_scene.root = tmp
@@ -255,9 +279,13 @@ def main(argv=None) -> int:
   p.add_argument("--checkpoint", required=True, help="training run folder or export folder")
   p.add_argument("--scene", required=True, help="input scene folder")
   p.add_argument("--out", required=True, help="output scene folder")
-  p.add_argument("--reference", type=int, default=None, help="training-frame index of the reference (default: the scene's)")
-  p.add_argument("--group-size", type=int, default=None, help="views per group incl. the reference (default: the model's N)")
-  p.add_argument("--steps", type=int, default=20, help="sampler steps")
+  p.add_argument("--overwrite", action="store_true",
+                 help="replace an existing --out that is not a finished relight output (it is deleted)")
+  p.add_argument("--reference", type=int_at_least(0), default=None,
+                 help="training-frame index of the reference (default: the scene's)")
+  p.add_argument("--group-size", type=int_at_least(2), default=None,
+                 help="views per group incl. the reference (default: the model's N)")
+  p.add_argument("--steps", type=int_at_least(1), default=20, help="sampler steps")
   p.add_argument("--guidance", type=float, default=3.0, help="classifier-free guidance scale")
   p.add_argument("--sampler", default="ddim", choices=("ddim", "dpmpp2m"))
   p.add_argument("--seed", type=int, default=0)
@@ -265,34 +293,38 @@ def main(argv=None) -> int:
   e = sub.add_parser("export", help="inference checkpoint from a training run")
   e.add_argument("--run", required=True)
   e.add_argument("--out", required=True)
+  e.add_argument("--overwrite", action="store_true",
+                 help="replace an existing --out that is not a finished export (it is deleted)")
   s = sub.add_parser("size", help="paper-size sizing report (eval_shape + compile on a simulated mesh)")
   s.add_argument("--config", default="paper", choices=("paper", "tiny"))
-  s.add_argument("--devices", type=int, default=8, help="simulated CPU devices")
-  s.add_argument("--fsdp", type=int, default=1)
-  s.add_argument("--frames", type=int, default=None)
-  s.add_argument("--image-size", type=int, default=None)
-  s.add_argument("--per-device-batch", type=int, default=1)
+  s.add_argument("--devices", type=int_at_least(1), default=8, help="simulated CPU devices")
+  s.add_argument("--fsdp", type=int_at_least(1), default=1)
+  s.add_argument("--frames", type=int_at_least(2), default=None)
+  s.add_argument("--image-size", type=int_at_least(8), default=None)
+  s.add_argument("--per-device-batch", type=int_at_least(1), default=1)
   s.add_argument("--remat", action="store_true", help="recompute UNet block activations in the backward pass")
   s.add_argument("--out", required=True, help="JSON report path")
   args = parser.parse_args(argv)
-  try:
-    if args.command == "relight":
-      relight_scene(args.checkpoint, args.scene, args.out, reference=args.reference,
-                    group_size=args.group_size, steps=args.steps, guidance=args.guidance,
-                    sampler=args.sampler, seed=args.seed, progress=not args.no_progress)
-    elif args.command == "export":
-      print(f"exported {export(args.run, args.out)}")
-    else:
-      from relight import sizing
-      report = sizing.size_in_subprocess(config=args.config, devices=args.devices, fsdp=args.fsdp,
-                                         frames=args.frames, image_size=args.image_size,
-                                         per_device_batch=args.per_device_batch, remat=args.remat)
-      atomic_write_text(args.out, json.dumps(report, indent=1))
-      print(sizing.summary(report))
-  except InputError as err:
-    print(f"error: {err}", file=sys.stderr)
-    return 2
-  return 0
+  return run_cli(lambda: _run(args))
+
+
+def _run(args) -> None:
+  if args.command == "relight":
+    check_output_dir(args.out, RELIGHT_MARKER, args.overwrite)  # before the model loads
+    relight_scene(args.checkpoint, args.scene, args.out, reference=args.reference,
+                  group_size=args.group_size, steps=args.steps, guidance=args.guidance,
+                  sampler=args.sampler, seed=args.seed, progress=not args.no_progress,
+                  overwrite=args.overwrite)
+  elif args.command == "export":
+    print(f"exported {export(args.run, args.out, overwrite=args.overwrite)}")
+  else:
+    from relight import sizing
+    check_output_file(args.out)  # before minutes of compiling
+    report = sizing.size_in_subprocess(config=args.config, devices=args.devices, fsdp=args.fsdp,
+                                       frames=args.frames, image_size=args.image_size,
+                                       per_device_batch=args.per_device_batch, remat=args.remat)
+    atomic_write_text(args.out, json.dumps(report, indent=1))
+    print(sizing.summary(report))
 
 
 if __name__ == "__main__":
