@@ -60,7 +60,7 @@ def make_scenes(out: Path, size: int, names) -> dict:
 
 def throughput(scene: Path, variants, batch: int, steps: int, extra) -> list[dict]:
   import jax
-  from nerfcast import render_cli
+  from nerfcast import render_views
   from nerfcast import train as train_lib
   rows = []
   for variant in variants:
@@ -73,11 +73,11 @@ def throughput(scene: Path, variants, batch: int, steps: int, extra) -> list[dic
       stats = trainer.train_step()
     jax.block_until_ready(stats["loss"])
     train_rays = batch * steps / (time.perf_counter() - t0)
-    fn = render_cli.make_render_chunk(trainer.model_graphdef, trainer.mesh)
+    fn = render_views.make_render_chunk(trainer.model_graphdef, trainer.mesh)
     rays = {k: v[0] for k, v in trainer.data.test.rays.items()}
-    render_cli.render_rays(fn, trainer.model_state, rays, trainer.mesh, trainer.config.render_chunk)  # compile
+    render_views.render_rays(fn, trainer.model_state, rays, trainer.mesh, trainer.config.render_chunk)  # compile
     t0 = time.perf_counter()
-    render_cli.render_rays(fn, trainer.model_state, rays, trainer.mesh, trainer.config.render_chunk)
+    render_views.render_rays(fn, trainer.model_state, rays, trainer.mesh, trainer.config.render_chunk)
     render_rays = rays["image_ids"].size / (time.perf_counter() - t0)
     samples = getattr(trainer.model_config, "num_samples", "?")
     rows.append({"variant": variant, "samples": samples, "train_rays_s": train_rays, "render_rays_s": render_rays})

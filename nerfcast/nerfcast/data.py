@@ -99,6 +99,19 @@ class SplitRays:
     return self.rgb.shape[:3]
 
 
+def _check_trainable(scene: scene_lib.Scene, train: scene_lib.SplitData) -> None:
+  """Refuses training sets a field cannot be fit to (they would train silently to nothing)."""
+  if len(train.names) < 2:
+    raise InputError(scene.root / scene_lib.SCENE_FILE,
+                     f"{len(train.names)} training view: a radiance field needs at least 2 views")
+  if train.masks is not None:
+    for name, mask in zip(train.names, train.masks):
+      if not np.any(mask > 0):
+        frame = next(f for f in scene.frames_in("train") if f.name == name)
+        where = scene.path(frame.mask) if frame.mask and frame.mask != "alpha" else scene.path(frame.image)
+        raise InputError(where, f"mask of training frame {name!r} is all zero (no object pixels)")
+
+
 class SceneData:
   """Train and test rays of a scene; see the module docstring."""
 
@@ -109,6 +122,7 @@ class SceneData:
     self.center, self.radius = bounding_sphere(self.scene)
     train = scene_lib.load_split(self.scene, "train", image_set=self.config.image_set,
                                  color_space=self.config.color_space, background=self.config.background)
+    _check_trainable(self.scene, train)
     self.has_masks = train.masks is not None
     self.bounded = self.has_masks if bounded is None else bounded
     self.reference_index = train.reference_index

@@ -13,6 +13,7 @@
 import jax
 import jax.numpy as jnp
 
+from eval import metrics as eval_metrics
 from nerfcast import ref_utils
 from nerfcast import stepfun
 
@@ -50,6 +51,6 @@ def compute_losses(outputs, batch, config):
     stats['mask'] = c.mask_weight * jnp.mean((outputs['acc'] - mask)**2)
   total = sum(stats.values())
   stats['mse'] = mse
-  stats['psnr'] = -10. * jnp.log10(jnp.maximum(mse, 1e-10))
+  stats['psnr'] = eval_metrics.mse_to_psnr(jnp.maximum(mse, 1e-10))
   stats['total'] = total
   return total, stats

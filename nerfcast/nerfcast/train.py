@@ -31,7 +31,6 @@ import functools
 import io
 import json
 import logging
-import math
 import sys
 import time
 from pathlib import Path
@@ -47,9 +46,10 @@ from tqdm import tqdm
 
 from eval.atomic import atomic_path, atomic_write_text
 from eval import metrics as eval_metrics
-from eval.errors import InputError
+from eval import gin_files
+from eval.errors import InputError, run_cli
 from nerfcast import data as data_lib
-from nerfcast import render_cli
+from nerfcast import render_views
 from nerfcast import sharding
 from nerfcast import skips as skips_lib
 
@@ -69,7 +69,7 @@ def _losses_lib():
   return losses
 
 
-class GinConfigError(ValueError):
+class GinConfigError(InputError):
   """A gin config file or binding could not be applied; says which and why."""
 
 
@@ -99,8 +99,8 @@ class TrainConfig:
   max_train_seconds: float | None = None  # stop once the training clock passes this
 
   def __post_init__(self):
-    if self.max_steps < 0 or self.batch_size < 1:
-      raise ValueError(f"TrainConfig needs max_steps >= 0 and batch_size >= 1, got {self.max_steps}, {self.batch_size}")
+    if self.max_steps < 1 or self.batch_size < 1:  # 0 steps would "finish" an untrained run
+      raise ValueError(f"TrainConfig needs max_steps >= 1 and batch_size >= 1, got {self.max_steps}, {self.batch_size}")
     if self.compute_dtype not in ("float32", "bfloat16"):
       raise ValueError(f"TrainConfig.compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
     if self.lr_init <= 0 or self.lr_final <= 0:
@@ -110,15 +110,10 @@ class TrainConfig:
 def parse_gin(config_files=(), bindings=()) -> None:
   """Parses gin files and bindings; raises GinConfigError naming the culprit."""
   _model_lib()  # registers NerfCastConfig with gin
-  for path in config_files:
-    if not Path(path).exists():
-      raise GinConfigError(f"gin config file {path} does not exist")
-  gin.clear_config()
   try:
-    gin.parse_config_files_and_bindings(list(config_files), list(bindings), finalize_config=False)
-  except Exception as e:  # gin raises ValueError, KeyError, SyntaxError, ImportError...
-    raise GinConfigError(f"bad gin config ({type(e).__name__}): {e}\n  files: {list(config_files)}\n"
-                         f"  bindings: {list(bindings)}") from None
+    gin_files.parse_gin(config_files, bindings, bindings_flag="--gin_bindings")
+  except InputError as e:
+    raise GinConfigError(e.path, e.problem) from None
 
 
 def configs_from_gin(image_set: str | None = None) -> dict:
@@ -131,7 +126,7 @@ def configs_from_gin(image_set: str | None = None) -> dict:
     configs = {"train": TrainConfig(), "data": data_lib.DataConfig(), "skip": skips_lib.SkipConfig(),
                "model": _model_lib().NerfCastConfig()}
   except (ValueError, TypeError) as e:
-    raise GinConfigError(f"bad value in the gin config: {e}") from None
+    raise GinConfigError("--gin_configs/--gin_bindings", f"bad value in the gin config: {e}") from None
   if image_set is not None:
     configs["data"] = dataclasses.replace(configs["data"], image_set=image_set)
   return configs
@@ -146,10 +141,6 @@ def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
   if config.grad_max_norm:
     return optax.chain(optax.clip_by_global_norm(config.grad_max_norm), adam)
   return adam
-
-
-def mse_to_psnr(mse):
-  return -10.0 * jnp.log10(mse) if isinstance(mse, jax.Array) else -10.0 * math.log10(max(float(mse), 1e-12))
 
 
 def fit_to_scene(model_config, data: data_lib.SceneData):
@@ -216,14 +207,13 @@ class Trainer:
 
       def loss_fn(model):
         outputs = model(batch, rng=rng, train=True, compute_dtype=compute_dtype)
-        loss, stats = losses.compute_losses(outputs, batch, model_config)
-        return loss, (stats, outputs["rgb"])
+        return losses.compute_losses(outputs, batch, model_config)
 
-      (loss, (stats, rgb)), grads = nnx.value_and_grad(loss_fn, has_aux=True)(model)
+      (loss, stats), grads = nnx.value_and_grad(loss_fn, has_aux=True)(model)
       optimizer.update(model, grads)
       stats = dict(stats)
       stats["loss"] = loss
-      stats["train_psnr"] = mse_to_psnr(jnp.mean((rgb.astype(jnp.float32) - batch["rgb"]) ** 2))
+      stats["train_psnr"] = stats["psnr"]
       return {"model": nnx.state(model), "opt": nnx.state(optimizer)}, stats
 
     return train_step
@@ -247,10 +237,10 @@ class Trainer:
   def render_test(self, views=None) -> dict:
     test = self.data.test
     if self._render_chunk is None:
-      self._render_chunk = render_cli.make_render_chunk(self.model_graphdef, self.mesh, self.compute_dtype)
+      self._render_chunk = render_views.make_render_chunk(self.model_graphdef, self.mesh, self.compute_dtype)
     idx = np.arange(len(test.names)) if views is None else np.asarray(views)
     rays = {k: v[idx] for k, v in test.rays.items()}
-    return render_cli.render_images(self._render_chunk, self.model_state, rays, self.mesh,
+    return render_views.render_images(self._render_chunk, self.model_state, rays, self.mesh,
                                     self.config.render_chunk)
 
   def evaluate(self, views=None, *, lpips: bool = False) -> dict:
@@ -259,7 +249,7 @@ class Trainer:
     idx = np.arange(len(test.names)) if views is None else np.asarray(views)
     pred = self.render_test(idx)["rgb"]
     space = self.data.config.color_space
-    per_image = eval_metrics.image_metrics(render_cli.to_display(pred, space), render_cli.to_display(test.rgb[idx], space), lpips=lpips)
+    per_image = eval_metrics.image_metrics(render_views.to_display(pred, space), render_views.to_display(test.rgb[idx], space), lpips=lpips)
     return {k: float(np.mean(v)) for k, v in per_image.items()}
 
   # ------------------------------------------------------------------ checkpoints
@@ -284,6 +274,9 @@ class Trainer:
   def restore(self, step: int | None = None) -> bool:
     """Restores the latest (or given) checkpoint; False if there is none."""
     mgr = self.checkpoint_manager()
+    if step is not None and step not in mgr.all_steps():
+      raise InputError(self.run_dir / "checkpoints", f"no checkpoint of step {step} "
+                                                     f"(saved steps: {sorted(mgr.all_steps()) or 'none'})")
     step = mgr.latest_step() if step is None else step
     if step is None:
       return False
@@ -309,7 +302,10 @@ class Trainer:
     if not config_path.exists():
       raise InputError(config_path, "not a nerfcast run folder (no saved gin config)")
     parse_gin([config_path])
-    info = json.loads((run_dir / "run_info.json").read_text())
+    try:
+      info = json.loads((run_dir / RUN_INFO).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+      raise InputError(run_dir / RUN_INFO, f"cannot read the run's info ({e})") from None
     train_config = TrainConfig()
     if num_devices is not None:
       train_config = dataclasses.replace(train_config, num_devices=num_devices)
@@ -362,6 +358,50 @@ def plot_metrics(rows: list[dict], path: Path, title: str = "") -> None:
 
 # ---------------------------------------------------------------------- the run
 
+RUN_INFO = "run_info.json"
+# run_info entries a checkpoint's shapes and meaning depend on; a resume must not change them.
+RESUME_KEYS = ("image_set", "num_train_images", "reference_index", "optimizer", "model_config")
+
+
+def run_info(trainer: Trainer, scene_dir) -> dict:
+  """What run_info.json records about a run (see the module doc)."""
+  model_config = trainer.model_config
+  return {"scene": str(scene_dir), "image_set": trainer.data.config.image_set, "skips": trainer.skips,
+          "devices": [str(d) for d in trainer.mesh.devices.reshape(-1)], "processes": jax.process_count(),
+          "num_train_images": trainer.data.num_images, "reference_index": trainer.data.reference_index,
+          "optimizer": {"grad_max_norm": repr(trainer.config.grad_max_norm)},
+          "model_config_class": type(model_config).__name__,
+          "model_config": {k: repr(v) for k, v in dataclasses.asdict(model_config).items()}}
+
+
+def _differences(saved, now, label: str) -> list[str]:
+  """'label: run has X, now Y' for each entry that differs (dicts compared entry by entry)."""
+  if isinstance(saved, dict) and isinstance(now, dict):
+    return [d for key in sorted(set(saved) | set(now))
+            for d in _differences(saved.get(key, "(unset)"), now.get(key, "(unset)"), f"{label}.{key}")]
+  return [] if saved == now else [f"{label}: run has {saved}, now {now}"]
+
+
+def check_resume_config(run_dir: Path, info: dict) -> None:
+  """Refuses to resume a run with another model or data config, naming what differs.
+
+  Runs without a run_info.json (never started) pass; entries an older run did
+  not record are not compared.
+  """
+  path = run_dir / RUN_INFO
+  if not path.exists():
+    return
+  try:
+    saved = json.loads(path.read_text())
+  except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    raise InputError(path, f"cannot read the run's saved config ({e}); use a new --out") from None
+  labels = {"model_config": info["model_config_class"], "optimizer": "TrainConfig"}
+  differ = [d for key in RESUME_KEYS if key in saved
+            for d in _differences(saved[key], info[key], labels.get(key, key))]
+  if differ:
+    raise InputError(run_dir, "cannot resume: this config differs from the run's saved one ("
+                     + "; ".join(differ) + "); use a new --out, or the run's own config (config.gin)")
+
 
 def train(scene_dir, run_dir, *, image_set: str | None = None, progress: bool = True) -> dict:
   """A full run from the parsed gin config; resumes from run_dir's checkpoints if present.
@@ -371,18 +411,19 @@ def train(scene_dir, run_dir, *, image_set: str | None = None, progress: bool = 
   run_dir = Path(run_dir)
   configs = configs_from_gin(image_set)
   data_config = configs["data"]
-  run_dir.mkdir(parents=True, exist_ok=True)
+  if run_dir.exists() and not run_dir.is_dir():
+    raise InputError(run_dir, "run folder path is a file; choose another --out")
   trainer = Trainer(scene_dir, run_dir=run_dir, data_config=data_config, train_config=configs["train"],
                     model_config=configs["model"], skip_config=configs["skip"])
   config = trainer.config
+  info = run_info(trainer, scene_dir)
+  # A resumed run must be the same run: compare before anything in run_dir is touched.
+  check_resume_config(run_dir, info)
+  run_dir.mkdir(parents=True, exist_ok=True)
+  resumed = trainer.restore()
   atomic_write_text(run_dir / "config.gin", gin.operative_config_str())
   atomic_write_text(run_dir / "config_all.gin", gin.config_str())
-  info = {"scene": str(scene_dir), "image_set": data_config.image_set, "skips": trainer.skips,
-          "devices": [str(d) for d in trainer.mesh.devices.reshape(-1)], "processes": jax.process_count(),
-          "num_train_images": trainer.data.num_images, "reference_index": trainer.data.reference_index,
-          "model_config": {k: repr(v) for k, v in dataclasses.asdict(trainer.model_config).items()}}
-  atomic_write_text(run_dir / "run_info.json", json.dumps(info, indent=1))
-  resumed = trainer.restore()
+  atomic_write_text(run_dir / RUN_INFO, json.dumps(info, indent=1))
   metrics_path = run_dir / "metrics.csv"
   # Rows written after the checkpoint we resumed from belong to the lost future: drop them.
   rows = [r for r in read_metrics(metrics_path) if resumed and int(r["step"]) <= trainer.step]
@@ -464,14 +505,12 @@ def main(argv=None) -> int:
   logging.getLogger("absl").setLevel(logging.WARNING)
   if args.coordinator:
     jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
-  try:
+
+  def run():
     parse_gin(args.gin_configs, args.gin_bindings)
-    metrics = train(args.scene, args.out, image_set=args.image_set, progress=not args.no_progress)
-  except (GinConfigError, InputError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 2
-  print(json.dumps(metrics))
-  return 0
+    print(json.dumps(train(args.scene, args.out, image_set=args.image_set, progress=not args.no_progress)))
+
+  return run_cli(run)
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ from eval import imageio
 from eval.scene import load_scene
 from eval.toy_scene import write_toy_scene
 from nerfcast import data as data_lib
-from nerfcast import render_cli
+from nerfcast import render_cli, render_views
 from nerfcast import train as train_lib
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -60,10 +60,10 @@ def test_render_cli_writes_views_maps_and_video(trained, tmp_path):
 def test_chunk_size_does_not_change_the_rendering(trained):
   scene_dir, run = trained
   trainer = train_lib.Trainer.from_run(run, scene_dir, num_devices=2)
-  fn = render_cli.make_render_chunk(trainer.model_graphdef, trainer.mesh)
+  fn = render_views.make_render_chunk(trainer.model_graphdef, trainer.mesh)
   rays = {k: v[0] for k, v in trainer.data.test.rays.items()}
-  small = render_cli.render_rays(fn, trainer.model_state, rays, trainer.mesh, chunk=50)  # ragged last chunk
-  whole = render_cli.render_rays(fn, trainer.model_state, rays, trainer.mesh, chunk=1024)
+  small = render_views.render_rays(fn, trainer.model_state, rays, trainer.mesh, chunk=50)  # ragged last chunk
+  whole = render_views.render_rays(fn, trainer.model_state, rays, trainer.mesh, chunk=1024)
   for k in whole:
     # Different chunk shapes compile to different reduction orders: float tolerance, not bitwise.
     np.testing.assert_allclose(small[k], whole[k], rtol=1e-4, atol=1e-4)
@@ -90,6 +90,6 @@ def test_turntable_cameras_orbit_the_bounds_centre(trained):
 
 def test_normals_and_depth_to_unit():
   n = np.array([[[0.0, 0.0, 2.0], [0.0, 0.0, 0.0]]])
-  np.testing.assert_allclose(render_cli.normals_to_unit(n), [[[0.5, 0.5, 1.0], [0.5, 0.5, 0.5]]])
-  d = render_cli.depth_to_unit(np.array([[1.0, 2.0, 5.0]]), np.array([1.0]), np.array([3.0]))
+  np.testing.assert_allclose(render_views.normals_to_unit(n), [[[0.5, 0.5, 1.0], [0.5, 0.5, 0.5]]])
+  d = render_views.depth_to_unit(np.array([[1.0, 2.0, 5.0]]), np.array([1.0]), np.array([3.0]))
   np.testing.assert_allclose(d, [[0.0, 0.5, 1.0]])
