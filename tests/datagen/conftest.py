@@ -2,7 +2,9 @@
 (llvm kernels compile once and are reused; see datagen.render)."""
 import pytest
 
-pytest.importorskip("mitsuba", reason="datagen tests need the datagen extra (mitsuba)")
+from required_deps import require
+
+require("mitsuba", "datagen tests need the datagen extra (mitsuba)")
 
 
 @pytest.fixture(scope="session")
