@@ -128,11 +128,23 @@ def validate(envmap, where="<envmap>") -> np.ndarray:
   return env.astype(np.float32)
 
 
+# The first bytes of the linear HDR formats: a file named .exr/.hdr must hold that
+# format (OpenImageIO reads by content, so a renamed 8-bit PNG would load as a dim "HDR" map).
+HDR_SIGNATURES = {".exr": (b"\x76\x2f\x31\x01",), ".hdr": (b"#?RADIANCE", b"#?RGBE")}
+
+
 def load_envmap(path) -> np.ndarray:
   """Reads an equirectangular EXR/HDR (any format OpenImageIO reads) and validates it."""
   path = Path(path)
   if not path.exists():
     raise InputError(path, "environment map file does not exist")
+  signatures = HDR_SIGNATURES.get(path.suffix.lower())
+  if signatures:
+    with open(path, "rb") as f:
+      head = f.read(16)
+    if not head.startswith(signatures):
+      raise InputError(path, f"not a {path.suffix.lower()[1:].upper()} file (its content is another format, "
+                             "e.g. a renamed 8-bit image); environment maps must be linear HDR")
   return validate(imageio.read_image(path), path)
 
 

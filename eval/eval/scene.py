@@ -238,9 +238,22 @@ def scene_from_dict(data: dict, root, where=None) -> Scene:
   return scene
 
 
+def _check_intrinsics_types(intr, where) -> None:
+  """int() and float() would accept "64" or 63.7 silently: sizes must be integers, the rest numbers."""
+  if not isinstance(intr, dict):
+    return  # reported below as a malformed entry
+  for key in ("fx", "fy", "cx", "cy", "width", "height"):
+    value = intr.get(key)
+    kinds = (int,) if key in ("width", "height") else (int, float)
+    if key in intr and (isinstance(value, bool) or not isinstance(value, kinds)):
+      raise InputError(where, f"intrinsics.{key} must be {'an integer' if kinds == (int,) else 'a number'}, "
+                              f"got {value!r}")
+
+
 def _frame_from_dict(raw: dict, where: str) -> Frame:
   try:
     intr = raw["intrinsics"]
+    _check_intrinsics_types(intr, where)
     intrinsics = Intrinsics(float(intr["fx"]), float(intr["fy"]), float(intr["cx"]), float(intr["cy"]),
                             int(intr["width"]), int(intr["height"]))
     c2w = np.asarray(raw["camera_to_world"], np.float64)
