@@ -78,6 +78,14 @@ class DatasetConfig:
   seed: int = 0
   scene: SceneConfig = dataclasses.field(default_factory=lambda: SceneConfig(num_test=0, extra_sets=("relit_gt",)))
 
+  def __post_init__(self):
+    counts = {"num_objects": self.num_objects, "lightings_per_object": self.lightings_per_object}
+    for name, value in counts.items():
+      if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"DatasetConfig.{name} must be an integer >= 1, got {value!r}")
+    if isinstance(self.object_offset, bool) or not isinstance(self.object_offset, int) or self.object_offset < 0:
+      raise ValueError(f"DatasetConfig.object_offset must be an integer >= 0, got {self.object_offset!r}")
+
   def to_dict(self) -> dict:
     return dataclasses.asdict(self)
 

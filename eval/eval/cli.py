@@ -30,7 +30,7 @@ from eval import scene as scene_lib
 from eval import tables
 from eval.atomic import atomic_write_bytes, atomic_write_text, check_output_dir
 from eval.errors import InputError, run_cli
-from eval.gin_files import parse_gin
+from eval.gin_files import bad_value, parse_gin
 
 RESULTS_FORMAT = "mvrelight-eval-results"
 RESULTS_VERSION = 1
@@ -215,7 +215,10 @@ def _run(args) -> int:
       raise InputError(args.out, "give --scene and at least one --pred METHOD=DIR")
     overrides = {k: v for k, v in (("name", args.protocol), ("align", args.align),
                                    ("lpips_net", args.lpips)) if v is not None}
-    protocol = protocol_lib.make_protocol(**overrides)
+    try:
+      protocol = protocol_lib.make_protocol(**overrides)
+    except ValueError as e:  # the flags are argparse choices: a bad value came from gin
+      raise bad_value(e, args.gin_file) from None
     images = {} if args.grid else None
     results = evaluate_scene(args.scene, args.pred, protocol, images)
     files = table_files([results])

@@ -18,13 +18,16 @@ _IN_FILE = re.compile(r'In file "([^"]+)"')
 
 def _culprit(err: Exception, files, bindings_flag: str) -> str:
   """The gin file the error happened in, else the bindings flag."""
-  found = _IN_FILE.search(str(err))
+  text = str(err)
+  found = _IN_FILE.search(text)
   if found:
     return found.group(1)
   name = getattr(err, "filename", None)
   if name:
     return next((f for f in files if Path(f).name == Path(name).name), name)
-  return bindings_flag if not files else ", ".join(map(str, files))
+  if "In bindings string" in text or isinstance(err, SyntaxError) or not files:
+    return bindings_flag  # gin names the file of a file's syntax error; none here
+  return ", ".join(map(str, files))
 
 
 def one_line(err: Exception) -> str:

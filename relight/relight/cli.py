@@ -84,6 +84,8 @@ class LoadedModel:
 
 def _read_run(run: Path):
   from relight.checkpoint import Checkpointer
+  if not (run / "checkpoints").is_dir():  # the Checkpointer would create it
+    raise InputError(run, "not a training run (no checkpoints/ folder)")
   ckpt = Checkpointer(run / "checkpoints", save_every=1, use_async=False)
   step = ckpt.latest_step()
   if step is None:
