@@ -5,9 +5,10 @@ import pytest
 
 from datagen import assets, envmaps
 from datagen.config import SceneConfig
-from datagen.scene_writer import write_scene
+from datagen.scene_writer import COMPLETE_MARKER, write_scene
 from eval import cameras as eval_cameras
 from eval.errors import InputError
+from eval.scene import load_scene
 
 
 def _write_obj(path, verts, faces):
@@ -139,3 +140,39 @@ def test_bad_config_values_rejected():
     SceneConfig(extra_sets=("bogus",))
   with pytest.raises(ValueError):
     SceneConfig(num_train=0)
+
+
+def test_a_scene_never_replaces_someone_elses_folder(tmp_path, renderer):
+  cfg = SceneConfig(asset="sphere", num_train=1, num_test=0, resolution=8, spp=1, extra_sets=())
+  mine = tmp_path / "mine"
+  mine.mkdir()
+  (mine / "thesis.tex").write_text("years of work")
+  with pytest.raises(InputError, match="--overwrite") as err:
+    write_scene(cfg, mine, renderer=renderer)
+  assert err.value.path == str(mine) and sorted(p.name for p in mine.iterdir()) == ["thesis.tex"]
+  notes = tmp_path / "notes.txt"
+  notes.write_text("keep")
+  with pytest.raises(InputError, match="not a folder"):
+    write_scene(cfg, notes, renderer=renderer, overwrite=True)
+  assert notes.read_text() == "keep" and sorted(p.name for p in tmp_path.iterdir()) == ["mine", "notes.txt"]
+  # A finished scene of ours is replaced by a rerun; someone's folder only with overwrite.
+  out = tmp_path / "scene"
+  write_scene(cfg, out, seed=1, renderer=renderer)
+  assert (out / COMPLETE_MARKER).is_file()
+  write_scene(cfg, out, seed=2, renderer=renderer)
+  assert load_scene(out).provenance["seed"] == 2
+  write_scene(cfg, mine, renderer=renderer, overwrite=True)
+  assert not (mine / "thesis.tex").exists() and load_scene(mine).frames
+
+
+def test_a_material_that_fails_to_convert_is_refused_not_greyed(tmp_path):
+  from types import SimpleNamespace
+
+  class BrokenMaterial:
+    def to_pbr(self):
+      raise KeyError("Kd")
+
+  geom = SimpleNamespace(visual=SimpleNamespace(material=BrokenMaterial(), kind="texture"))
+  with pytest.raises(InputError, match=r"chair\.obj.*KeyError") as err:
+    assets._material_from_trimesh(geom, tmp_path / "chair.obj")  # noqa: SLF001
+  assert err.value.path == str(tmp_path / "chair.obj")

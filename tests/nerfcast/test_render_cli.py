@@ -93,3 +93,52 @@ def test_normals_and_depth_to_unit():
   np.testing.assert_allclose(render_views.normals_to_unit(n), [[[0.5, 0.5, 1.0], [0.5, 0.5, 0.5]]])
   d = render_views.depth_to_unit(np.array([[1.0, 2.0, 5.0]]), np.array([1.0]), np.array([3.0]))
   np.testing.assert_allclose(d, [[0.0, 0.5, 1.0]])
+
+
+# ------------------------------------------------------------------- a healthy run is never harmed
+
+
+def _files(folder):
+  return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(Path(folder).rglob("*")) if p.is_file()}
+
+
+def test_resume_with_another_model_config_is_refused_and_touches_nothing(trained, capsys):
+  scene_dir, run = trained
+  before = _files(run)
+  rc = train_lib.main(["--scene", str(scene_dir), "--out", str(run), "--no_progress", "--gin_configs",
+                       str(ROOT / "gin_configs/nerfcast/cpu_small.gin"), str(ROOT / "gin_configs/nerfcast/test_tiny.gin"),
+                       "--gin_bindings", "TrainConfig.max_steps = 40", "TrainConfig.num_devices = 2",
+                       "NerfCastConfig.grid_levels = 2"])
+  err = capsys.readouterr().err
+  assert rc == 2 and "Traceback" not in err
+  assert str(run) in err and "cannot resume" in err and "NerfCastConfig.grid_levels: run has 4, now 2" in err
+  assert _files(run) == before  # config.gin, config_all.gin, run_info.json and checkpoints as they were
+  # ... and the run still renders.
+  assert train_lib.Trainer.from_run(run, scene_dir, num_devices=2).step == 30
+  train_lib.parse_gin([], [])
+
+
+def test_render_of_a_step_without_checkpoint_names_the_saved_steps(trained, tmp_path, capsys):
+  scene_dir, run = trained
+  rc = render_cli.main(["--run", str(run), "--scene", str(scene_dir), "--out", str(tmp_path / "out"),
+                        "--step", "999", "--num_devices", "2"])
+  err = capsys.readouterr().err
+  assert rc == 2 and "Traceback" not in err
+  assert f"{run / 'checkpoints'}: no checkpoint of step 999 (saved steps: [30])" in err
+  assert not (tmp_path / "out").exists()
+  train_lib.parse_gin([], [])
+
+
+def test_render_into_a_folder_of_other_files_is_refused(trained, tmp_path, capsys):
+  scene_dir, run = trained
+  out = tmp_path / "mine"
+  out.mkdir()
+  (out / "notes.txt").write_text("keep")
+  rc = render_cli.main(["--run", str(run), "--scene", str(scene_dir), "--out", str(out), "--turntable_frames", "0",
+                        "--num_devices", "2"])
+  assert rc == 2 and "--overwrite" in capsys.readouterr().err
+  assert _files(out) == {"notes.txt": b"keep"}
+  assert render_cli.main(["--run", str(run), "--scene", str(scene_dir), "--out", str(out), "--turntable_frames", "0",
+                          "--num_devices", "2", "--overwrite"]) == 0
+  assert not (out / "notes.txt").exists() and (out / "render_info.json").exists()
+  train_lib.parse_gin([], [])

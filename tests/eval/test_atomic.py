@@ -1,0 +1,93 @@
+"""atomic_dir never deletes what it did not write: a folder is replaced only when it is a
+finished output of the same command (its marker), empty, or the caller says overwrite."""
+import json
+
+import pytest
+
+from eval.atomic import atomic_dir, check_output_dir
+from eval.errors import InputError
+
+MARKER = "tool_complete.json"
+
+
+def _write(out, text="new", **kwargs):
+  with atomic_dir(out, MARKER, {"run": text}, **kwargs) as tmp:
+    (tmp / "result.txt").write_text(text)
+
+
+def _siblings(path):
+  return sorted(p.name for p in path.parent.iterdir() if p.name.startswith(f".{path.name}."))
+
+
+def test_writes_the_marker_last_and_a_rerun_replaces_a_finished_output(tmp_path):
+  out = tmp_path / "out"
+  _write(out, "first")
+  assert json.loads((out / MARKER).read_text()) == {"run": "first"}
+  (out / "stale.txt").write_text("from the first run")
+  _write(out, "second")
+  assert (out / "result.txt").read_text() == "second" and not (out / "stale.txt").exists()
+  assert _siblings(out) == []
+
+
+def test_refuses_a_folder_of_someone_elses_files(tmp_path):
+  out = tmp_path / "photos"
+  out.mkdir()
+  (out / "precious.jpg").write_text("years of work")
+  with pytest.raises(InputError, match="--overwrite") as err:
+    _write(out)
+  assert err.value.path == str(out)
+  assert sorted(p.name for p in out.iterdir()) == ["precious.jpg"] and _siblings(out) == []
+  _write(out, overwrite=True)  # only when asked
+  assert sorted(p.name for p in out.iterdir()) == sorted([MARKER, "result.txt"])
+
+
+def test_refuses_an_unfinished_output_of_the_same_command(tmp_path):
+  out = tmp_path / "out"
+  out.mkdir()
+  (out / "result.txt").write_text("half")  # no marker: a crash, or another tool's folder
+  with pytest.raises(InputError, match=MARKER):
+    _write(out)
+  assert (out / "result.txt").read_text() == "half"
+
+
+def test_an_empty_folder_is_filled(tmp_path):
+  out = tmp_path / "empty"
+  out.mkdir()
+  _write(out)
+  assert (out / "result.txt").read_text() == "new"
+
+
+@pytest.mark.parametrize("overwrite", [False, True])
+def test_a_regular_file_in_the_way_is_refused_never_moved(tmp_path, overwrite):
+  out = tmp_path / "notes.txt"
+  out.write_text("keep me")
+  with pytest.raises(InputError, match="not a folder"):
+    _write(out, overwrite=overwrite)
+  assert out.read_text() == "keep me"
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
+def test_a_path_under_a_file_is_refused(tmp_path):
+  (tmp_path / "file").write_text("x")
+  with pytest.raises(InputError, match="is a file"):
+    check_output_dir(tmp_path / "file" / "out", MARKER)
+
+
+def test_a_failure_inside_leaves_the_old_output_and_no_temporary(tmp_path):
+  out = tmp_path / "out"
+  _write(out, "good")
+  with pytest.raises(RuntimeError):
+    with atomic_dir(out, MARKER) as tmp:
+      (tmp / "result.txt").write_text("half")
+      raise RuntimeError("killed")
+  assert (out / "result.txt").read_text() == "good" and _siblings(out) == []
+
+
+def test_a_folder_that_appears_meanwhile_is_not_replaced(tmp_path):
+  out = tmp_path / "out"
+  with pytest.raises(InputError):
+    with atomic_dir(out, MARKER) as tmp:
+      (tmp / "result.txt").write_text("ours")
+      out.mkdir()
+      (out / "theirs.txt").write_text("written while we worked")
+  assert sorted(p.name for p in out.iterdir()) == ["theirs.txt"] and _siblings(out) == []
