@@ -190,6 +190,7 @@ GOOD_DG = ["--gin_param", "SceneConfig.num_train = 1", "--gin_param", "SceneConf
            "--gin_param", "SceneConfig.resolution = 8", "--gin_param", "SceneConfig.spp = 1"]
 RELIGHT = ["relight", "--checkpoint", str(TINY_EXPORT), "--scene", S, "--no-progress"]
 NC = ["--scene", S, "--no_progress", "--gin_configs", *NERFCAST_GIN]
+UNWRITABLE = "/proc/mvrelight_no_such_dir"  # nothing can be created under /proc, even as root
 
 # (id, cli, argv, output path key (checked untouched), substrings the error must contain)
 CASES = [
@@ -204,6 +205,8 @@ CASES = [
     ("dg-builtin-out-file", D, ["builtin", "shiny_demo", "--out", "{file}", "--size", "8"], "file", ["{file}"]),
     ("dg-builtin-out-under-file", D, ["builtin", "shiny_demo", "--out", "{file}/scene", "--size", "8"], "file",
      ["{file}", "is a file"]),
+    ("dg-out-unwritable", D, ["builtin", "shiny_demo", "--out", f"{UNWRITABLE}/scene", "--size", "8"], None,
+     [UNWRITABLE]),
     ("dg-no-command", D, [], None, ["command"]),
     ("dg-scene-gin-missing", D, ["scene", "--gin_file", "{missing}.gin", "--out", "{missing}"], "missing",
      ["{missing}.gin", "does not exist"]),
@@ -344,6 +347,7 @@ CASES = [
      ["{navi_q0}/annotations.json", "q is zero"]),
     ("im-navi-out-foreign-scene", I, ["navi", "{navi}", "--out", "{user_scene}"], "user_scene",
      ["{user_scene}/scene.json", "--overwrite"]),
+    ("im-out-unwritable", I, ["navi", "{navi}", "--out", f"{UNWRITABLE}/scene"], None, [UNWRITABLE]),
     ("im-layout", I, ["colmap", "{navi}", "--out", "{missing}"], "missing", ["layout"]),
     # relight.cli
     ("rl-steps-0", R, [*RELIGHT, "--out", "{missing}", "--steps", "0"], "missing", ["--steps"]),
@@ -410,6 +414,7 @@ CASES = [
     ("nc-image-set", N, [*NC, "--image_set", "relit_gtt", "--out", "{missing}"], "missing",
      ["{scene}/scene.json", "relit_gtt"]),
     ("nc-out-file", N, [*NC, "--out", "{file}"], "file", ["{file}"]),
+    ("nc-out-unwritable", N, [*NC, "--out", f"{UNWRITABLE}/run"], None, [UNWRITABLE]),
     ("nc-resume-other-model", N, [*NC, "--out", "{otherrun}"], "otherrun",
      ["{otherrun}", "cannot resume", "grid_levels"]),
     # nerfcast.render_cli
