@@ -179,6 +179,7 @@ def w(tmp_path_factory):
   (p["otherrun"] / "run_info.json").write_text(json.dumps(
       {"image_set": None, "model_config": {"grid_levels": "999"}}))
   (p["otherrun"] / "config.gin").write_text("# the healthy run's config\n")
+  (p["otherrun"] / "checkpoints" / "30").mkdir(parents=True)
   return p
 
 

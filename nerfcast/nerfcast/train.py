@@ -385,11 +385,11 @@ def _differences(saved, now, label: str) -> list[str]:
 def check_resume_config(run_dir: Path, info: dict) -> None:
   """Refuses to resume a run with another model or data config, naming what differs.
 
-  Runs without a run_info.json (never started) pass; entries an older run did
-  not record are not compared.
+  Runs without a checkpoint (nothing to resume) or a run_info.json pass;
+  entries an older run did not record are not compared.
   """
-  path = run_dir / RUN_INFO
-  if not path.exists():
+  path, checkpoints = run_dir / RUN_INFO, run_dir / "checkpoints"
+  if not path.exists() or not checkpoints.is_dir() or not any(p.name.isdigit() for p in checkpoints.iterdir()):
     return
   try:
     saved = json.loads(path.read_text())
