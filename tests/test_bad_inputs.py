@@ -186,7 +186,7 @@ def w(tmp_path_factory):
 # ----------------------------------------------------------------------------- the table
 
 S = "{scene}"
-D, E, I, R, N, C = "datagen", "eval", "importers", "relight", "nerfcast.train", "render_cli"
+D, E, I, R, N, C, L = "datagen", "eval", "importers", "relight", "nerfcast.train", "render_cli", "launch.demo"
 GOOD_DG = ["--gin_param", "SceneConfig.num_train = 1", "--gin_param", "SceneConfig.num_test = 0",
            "--gin_param", "SceneConfig.resolution = 8", "--gin_param", "SceneConfig.spp = 1"]
 RELIGHT = ["relight", "--checkpoint", str(TINY_EXPORT), "--scene", S, "--no-progress"]
@@ -430,6 +430,12 @@ CASES = [
     ("rc-out-user", C, ["--run", "{otherrun}", "--scene", S, "--out", "{user}"], "user",
      ["{user}", "--overwrite"]),
     ("rc-out-file", C, ["--run", "{otherrun}", "--scene", S, "--out", "{file}"], "file", ["{file}"]),
+    # launch.demo
+    ("demo-size-0", L, ["--out", "{missing}", "--size", "0"], "missing", ["--size"]),
+    ("demo-size-4", L, ["--out", "{missing}", "--size", "4"], "missing", ["--size"]),
+    ("demo-steps-0", L, ["--out", "{missing}", "--steps", "0"], "missing", ["--steps"]),
+    ("demo-batch-0", L, ["--out", "{missing}", "--batch_size", "-1"], "missing", ["--batch_size"]),
+    ("demo-out-file", L, ["--out", "{file}"], "file", ["{file}"]),
 ]
 
 # Real entry points (python -m ...): the exit code and message must reach the shell.
@@ -455,6 +461,8 @@ def _main(cli: str):
     from relight.cli import main
   elif cli == N:
     from nerfcast.train import main
+  elif cli == L:
+    from launch.demo import main
   else:
     from nerfcast.render_cli import main
   return main

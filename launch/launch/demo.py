@@ -17,25 +17,41 @@ Every step is resumable: rerunning the command skips what finished.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
-from launch.steps import python_module, run_step
+from eval.errors import InputError, int_at_least, run_cli
+from launch.steps import StepFailed, python_module, run_step
 
 REPO = Path(__file__).resolve().parents[2]
 CHECKPOINT = REPO / "relight" / "checkpoints" / "tiny"
 
 
-def main(argv=None) -> None:
+def main(argv=None) -> int:
   p = argparse.ArgumentParser(prog="python -m launch.demo", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--out", type=Path, default=Path("runs/demo"))
-  p.add_argument("--size", type=int, default=64, help="image resolution of the built-in scene")
-  p.add_argument("--steps", type=int, default=200, help="nerfcast steps per run (CPU demo scale)")
-  p.add_argument("--batch_size", type=int, default=512, help="nerfcast rays per step")
+  p.add_argument("--size", type=int_at_least(8), default=64, help="image resolution of the built-in scene")
+  p.add_argument("--steps", type=int_at_least(1), default=200, help="nerfcast steps per run (CPU demo scale)")
+  p.add_argument("--batch_size", type=int_at_least(1), default=512, help="nerfcast rays per step")
   p.add_argument("--checkpoint", type=Path, default=CHECKPOINT, help="relighting model checkpoint")
   args = p.parse_args(argv)
+  return run_cli(lambda: _run(args))
+
+
+def _run(args) -> int:
   out = args.out.resolve()
+  if out.exists() and not out.is_dir():
+    raise InputError(out, "--out is a file; the demo writes a folder")
+  try:
+    return _pipeline(args, out)
+  except StepFailed as e:  # the step's own error is in its log, quoted in the message
+    print(f"error: {e}", file=sys.stderr)
+    return 1
+
+
+def _pipeline(args, out: Path) -> int:
   start = time.time()
   scene_dir = out / "scene"
 
@@ -86,7 +102,7 @@ def main(argv=None) -> None:
   print("\n== eval: test views of the built-in scene ==")
   code = eval_cli.main(args_eval)
   if code:
-    raise SystemExit(code)
+    return code
   from eval import report as report_lib
   figures = [("test views: ground truth, each method and its |error|", out / "eval" / "grid.png"),
              *plots.items()]
@@ -96,7 +112,8 @@ def main(argv=None) -> None:
                                  notes=[f"methods: {', '.join(methods)}"])
   print(f"report: {page}")
   print(f"demo finished in {time.time() - start:.0f} s; outputs in {out}")
+  return 0
 
 
 if __name__ == "__main__":
-  main()
+  sys.exit(main())
