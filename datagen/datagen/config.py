@@ -78,23 +78,31 @@ class DatasetConfig:
   seed: int = 0
   scene: SceneConfig = dataclasses.field(default_factory=lambda: SceneConfig(num_test=0, extra_sets=("relit_gt",)))
 
+  def __post_init__(self):
+    counts = {"num_objects": self.num_objects, "lightings_per_object": self.lightings_per_object}
+    for name, value in counts.items():
+      if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"DatasetConfig.{name} must be an integer >= 1, got {value!r}")
+    if isinstance(self.object_offset, bool) or not isinstance(self.object_offset, int) or self.object_offset < 0:
+      raise ValueError(f"DatasetConfig.object_offset must be an integer >= 0, got {self.object_offset!r}")
+
   def to_dict(self) -> dict:
     return dataclasses.asdict(self)
 
 
 def from_gin(path=None, bindings=(), kind=SceneConfig, with_text: bool = False):
   """Parses gin files (a path or a list) and bindings, returns kind() (and the
-  resolved config text if with_text) and clears gin state."""
+  resolved config text if with_text) and clears gin state. Bad files, bindings
+  or values raise InputError naming the file (or --gin_param)."""
+  from eval.gin_files import bad_value, parse_gin  # noqa: PLC0415
   paths = [] if path is None else [str(p) for p in (path if isinstance(path, (list, tuple)) else [path])]
-  for p in paths:
-    if not Path(p).exists():
-      from eval.errors import InputError  # noqa: PLC0415
-      raise InputError(p, "gin config file does not exist")
   with gin.unlock_config():
-    gin.clear_config()
     try:
-      gin.parse_config_files_and_bindings(paths, list(bindings))
-      out = DatasetConfig(scene=SceneConfig()) if kind is DatasetConfig else kind()
+      parse_gin(paths, bindings)
+      try:
+        out = DatasetConfig(scene=SceneConfig()) if kind is DatasetConfig else kind()
+      except (ValueError, TypeError) as e:
+        raise bad_value(e, paths) from None
       text = gin.config_str()
     finally:
       gin.clear_config()
