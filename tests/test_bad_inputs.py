@@ -187,6 +187,8 @@ def w(tmp_path_factory):
 
 S = "{scene}"
 D, E, I, R, N, C, L = "datagen", "eval", "importers", "relight", "nerfcast.train", "render_cli", "launch.demo"
+T = "relight.train"
+TINY_TRAIN = str(REPO / "gin_configs/relight/tiny_cpu.gin")
 GOOD_DG = ["--gin_param", "SceneConfig.num_train = 1", "--gin_param", "SceneConfig.num_test = 0",
            "--gin_param", "SceneConfig.resolution = 8", "--gin_param", "SceneConfig.spp = 1"]
 RELIGHT = ["relight", "--checkpoint", str(TINY_EXPORT), "--scene", S, "--no-progress"]
@@ -195,6 +197,15 @@ UNWRITABLE = "/proc/mvrelight_no_such_dir"  # nothing can be created under /proc
 
 # (id, cli, argv, output path key (checked untouched), substrings the error must contain)
 CASES = [
+    # relight.train: gin files and bindings, the dataset, --out; nothing is written
+    ("rt-gin-missing", T, ["--gin_configs", "{missing}.gin", "--out", "{missing}"], "missing", ["{missing}.gin"]),
+    ("rt-gin-unknown", T, ["--gin_configs", "{typo_gin}", "--out", "{missing}"], "missing", ["{typo_gin}"]),
+    ("rt-binding-typo", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.datset = 'x'", "--out",
+                            "{missing}"], "missing", ["--gin_bindings", "datset"]),
+    ("rt-dataset-missing", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{missing}'",
+                               "--out", "{missing}"], "missing", ["{missing}", "neither a dataset"]),
+    ("rt-dataset-not-scenes", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{user}'",
+                                  "--out", "{missing}"], "missing", ["{user}"]),
     # datagen: numbers, names, outputs
     ("dg-size-0", D, ["builtin", "shiny_demo", "--out", "{missing}", "--size", "0"], "missing", ["--size"]),
     ("dg-size-neg", D, ["builtin", "shiny_demo", "--out", "{missing}", "--size", "-5"], "missing", ["--size"]),
@@ -440,6 +451,15 @@ CASES = [
 
 # Real entry points (python -m ...): the exit code and message must reach the shell.
 SUBPROCESS_CASES = [
+    # relight.train: gin files and bindings, the dataset, --out; nothing is written
+    ("rt-gin-missing", T, ["--gin_configs", "{missing}.gin", "--out", "{missing}"], "missing", ["{missing}.gin"]),
+    ("rt-gin-unknown", T, ["--gin_configs", "{typo_gin}", "--out", "{missing}"], "missing", ["{typo_gin}"]),
+    ("rt-binding-typo", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.datset = 'x'", "--out",
+                            "{missing}"], "missing", ["--gin_bindings", "datset"]),
+    ("rt-dataset-missing", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{missing}'",
+                               "--out", "{missing}"], "missing", ["{missing}", "neither a dataset"]),
+    ("rt-dataset-not-scenes", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{user}'",
+                                  "--out", "{missing}"], "missing", ["{user}"]),
     ("sub-dg-size-0", "datagen.cli", ["builtin", "shiny_demo", "--out", "{missing}", "--size", "0"], "missing",
      ["--size"]),
     ("sub-im-reference-99", "eval.importers", ["navi", "{navi}", "--out", "{missing}", "--reference", "99"],
@@ -463,6 +483,8 @@ def _main(cli: str):
     from nerfcast.train import main
   elif cli == L:
     from launch.demo import main
+  elif cli == T:
+    from relight.train import main
   else:
     from nerfcast.render_cli import main
   return main

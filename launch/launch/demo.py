@@ -4,8 +4,8 @@
 
 1. datagen renders the built-in shiny scene (16 training views, each under a
    different lighting, 8 test views under the reference lighting).
-2. relight harmonizes the training views with the shipped tiny model
-   (`relight/checkpoints/tiny`); skipped, and said, if that checkpoint is absent.
+2. relight harmonizes the training views with the shipped CPU-scale model
+   (`relight/checkpoints/cpu64`); skipped, and said, if that checkpoint is absent.
 3. nerfcast reconstructs from the harmonized views (NeRF-Casting + shading
    embedding) and, as a baseline, from the raw views with per-image appearance
    embeddings (NeRF-W style); it renders the test views.
@@ -25,7 +25,7 @@ from eval.errors import InputError, int_at_least, run_cli
 from launch.steps import StepFailed, python_module, run_step
 
 REPO = Path(__file__).resolve().parents[2]
-CHECKPOINT = REPO / "relight" / "checkpoints" / "tiny"
+CHECKPOINT = REPO / "relight" / "checkpoints" / "cpu64"
 
 
 def main(argv=None) -> int:

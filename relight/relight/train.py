@@ -488,6 +488,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
   """
   lib = model_lib()
   out = Path(out)
+  paths = dataset if isinstance(dataset, (list, tuple)) else [dataset]
+  scene_paths = [p for d in paths for p in data_lib.dataset_scene_paths(d)]  # before writing anything
   out.mkdir(parents=True, exist_ok=True)
   unet_config = unet_config or lib.UNetConfig()
   vae_config = vae_config or lib.VAEConfig()
@@ -514,8 +516,6 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
   if jax.process_index() == 0:
     (out / "config.gin").write_text(gin.config_str())
 
-  paths = dataset if isinstance(dataset, (list, tuple)) else [dataset]
-  scene_paths = [p for d in paths for p in data_lib.dataset_scene_paths(d)]
   iterator = data_lib.SceneBatchIterator(
       scene_paths, global_batch=batch_size, frames=plan.stages[0].frames, image_size=image_size,
       seed=seed, process_index=jax.process_index(), process_count=jax.process_count())
@@ -675,11 +675,22 @@ def main(argv=None):
   parser.add_argument("--num_processes", type=int, default=1)
   parser.add_argument("--process_id", type=int, default=0)
   args = parser.parse_args(argv)
+  from eval.errors import run_cli
+  return run_cli(lambda: _main(args))
+
+
+def _main(args) -> int:
+  """Bad input (a gin file or binding, the dataset, --out) is one line naming it, exit 2."""
+  from eval.gin_files import parse_gin
   if args.coordinator:
     jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
   model_lib()  # registers the model's gin configurables (UNetConfig, VAEConfig, NoiseSchedule)
-  gin.parse_config_files_and_bindings(args.gin_configs, args.gin_bindings)
-  result = train(args.out)
+  parse_gin(args.gin_configs, args.gin_bindings, bindings_flag="--gin_bindings")
+  from eval.errors import InputError
+  try:
+    result = train(args.out)
+  except InputError as err:  # gin appends "In call to configurable ..." lines: keep one line
+    raise InputError(err.path, err.problem) from None
   _log(f"done: step {result['step']} stage {result['stage']} loss {result['loss']:.5f}"
        + (f" (stopped by {result['stopped']})" if result["stopped"] else ""))
   return 0
