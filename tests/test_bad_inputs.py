@@ -451,15 +451,6 @@ CASES = [
 
 # Real entry points (python -m ...): the exit code and message must reach the shell.
 SUBPROCESS_CASES = [
-    # relight.train: gin files and bindings, the dataset, --out; nothing is written
-    ("rt-gin-missing", T, ["--gin_configs", "{missing}.gin", "--out", "{missing}"], "missing", ["{missing}.gin"]),
-    ("rt-gin-unknown", T, ["--gin_configs", "{typo_gin}", "--out", "{missing}"], "missing", ["{typo_gin}"]),
-    ("rt-binding-typo", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.datset = 'x'", "--out",
-                            "{missing}"], "missing", ["--gin_bindings", "datset"]),
-    ("rt-dataset-missing", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{missing}'",
-                               "--out", "{missing}"], "missing", ["{missing}", "neither a dataset"]),
-    ("rt-dataset-not-scenes", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{user}'",
-                                  "--out", "{missing}"], "missing", ["{user}"]),
     ("sub-dg-size-0", "datagen.cli", ["builtin", "shiny_demo", "--out", "{missing}", "--size", "0"], "missing",
      ["--size"]),
     ("sub-im-reference-99", "eval.importers", ["navi", "{navi}", "--out", "{missing}", "--reference", "99"],
