@@ -50,17 +50,15 @@ def render_heldout(out: Path) -> Path:
 
 def load_heldout(dataset: Path, image_size: int) -> list[dict]:
   """Per scene: inputs, targets [V, S, S, 3] in [-1, 1], masks [V, S, S], cameras, reference, class."""
-  from eval.scene import load_scene, load_split
+  from eval.scene import load_scene
   from relight import data as data_lib
   scenes = []
   for path in data_lib.dataset_scene_paths(dataset):
     arrays = data_lib.load_scene_arrays(path, image_size)
     scene = load_scene(path, check_files=False)
-    masks = load_split(scene, "train", color_space="srgb").masks
     scenes.append({"name": path.name, "class": scene.material_class, "inputs": arrays.inputs,
                    "targets": arrays.targets, "c2w": arrays.camera_to_world, "K": arrays.intrinsics,
-                   "ref": arrays.reference_index,
-                   "masks": data_lib.box_downsample(masks[..., None], image_size)[..., 0]})
+                   "ref": arrays.reference_index, "masks": arrays.masks})
   return scenes
 
 
@@ -100,7 +98,7 @@ def relight_all(model, scenes, group_size, steps, guidance, sampler) -> tuple[li
   preds, t0 = [], time.perf_counter()
   for s in scenes:
     relit = relight_cli.relight_views(model, s["inputs"], s["c2w"], s["K"], s["ref"], group_size,
-                                      steps=steps, guidance=guidance, sampler=sampler)
+                                      steps=steps, guidance=guidance, sampler=sampler, masks=s["masks"])
     pred = s["inputs"].copy()  # the reference keeps its pixels (and is not scored)
     for v, img in relit.items():
       pred[v] = img

@@ -232,18 +232,24 @@ def _relight_group(model: LoadedModel, inputs, c2w, intrinsics, *, steps, guidan
   """inputs [N, S, S, 3] in [-1, 1] (view 0 the reference) -> relit [N, S, S, 3] in [-1, 1]."""
   relit = conditioning.relit_images(model.unet, model.vae, model.latent_scale, inputs[None], c2w[None],
                                     intrinsics[None], steps=steps, guidance=guidance, sampler=sampler,
-                                    rng=rng, schedule=train_lib.model_lib().NoiseSchedule())
+                                    rng=rng, schedule=train_lib.model_lib().NoiseSchedule(),
+                                    residual=bool(model.record.get("residual_latents")))
   return np.asarray(relit[0])
 
 
 def relight_views(model: LoadedModel, inputs, camera_to_world, intrinsics, reference: int, group_size: int,
-                  *, steps, guidance, sampler, seed=0, progress=False) -> dict:
+                  *, steps, guidance, sampler, seed=0, progress=False, masks=None) -> dict:
   """Relights every view of one scene at the model's resolution in groups with the reference.
 
-  inputs [V, S, S, 3] in [-1, 1], camera_to_world [V, 4, 4], intrinsics [V, 3, 3] (pixels of S).
+  inputs [V, S, S, 3] in [-1, 1], camera_to_world [V, 4, 4], intrinsics [V, 3, 3] (pixels of S),
+  masks [V, S, S] foreground coverage or None (all foreground): a model trained on
+  colour-transferred inputs (its record's "color_transfer_inputs") gets them so here too.
   Returns {view: relit [S, S, 3] in [-1, 1]} for every view but the reference.
   """
   groups = relight_groups(len(inputs), reference, group_size)
+  if model.record.get("color_transfer_inputs"):
+    masks = np.ones(inputs.shape[:3], np.float32) if masks is None else masks
+    inputs = data_lib.color_transferred(inputs, masks, reference)
   relit = {}
   from tqdm import tqdm
   rng = jax.random.key(seed)
@@ -290,8 +296,9 @@ def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=
   srgb = load_split(scene, "train", color_space="srgb")
   inputs = np.clip(data_lib.box_downsample(srgb.images, size), 0, 1) * 2 - 1
   intrinsics = data_lib.scale_intrinsics(srgb.intrinsics, size / srgb.width)
+  masks = None if srgb.masks is None else data_lib.box_downsample(srgb.masks[..., None], size)[..., 0]
   relit = relight_views(model, inputs, srgb.camera_to_world, intrinsics, ref, group_size, steps=steps,
-                        guidance=guidance, sampler=sampler, seed=seed, progress=progress)
+                        guidance=guidance, sampler=sampler, seed=seed, progress=progress, masks=masks)
   ref_id = train_frames[ref].illumination
   with atomic_dir(out_dir, RELIGHT_MARKER, {"reference": ref, "groups": groups}, overwrite=overwrite) as tmp:
     shutil.copytree(scene.root, tmp, dirs_exist_ok=True)

@@ -43,15 +43,21 @@ def build(vae, inputs, camera_to_world, intrinsics, latent_scale):
 
 
 def relit_images(unet, vae, latent_scale, inputs, camera_to_world, intrinsics, *, steps, guidance,
-                 sampler, rng, schedule):
+                 sampler, rng, schedule, residual=False):
   """Relights B groups: inputs [B, N, H, W, 3] in [-1, 1] (view 0 the reference) ->
   [B, N, H, W, 3] in [-1, 1], every view lit like view 0 (the reference's own output
-  is the model's too; callers keep the reference's pixels)."""
+  is the model's too; callers keep the reference's pixels).
+
+  residual: the model diffuses relit - cond latents (losses.diffusion_loss's residual):
+  the sample is added to the conditioning latents before decoding.
+  """
   cond = _build_jit(vae, jnp.asarray(inputs), jnp.asarray(camera_to_world, jnp.float32),
                     jnp.asarray(intrinsics, jnp.float32), jnp.float32(latent_scale))
   z = sampling.sample(unet, cond["cond_latents"], cond["raymaps"], cond["reference_map"],
                       sampler=sampler, steps=steps, guidance_scale=guidance, rng=rng,
                       schedule=schedule)
+  if residual:
+    z = z + cond["cond_latents"]
   return _decode_jit(vae, z, jnp.float32(latent_scale))
 
 

@@ -83,6 +83,7 @@ class SceneArrays:
   camera_to_world: np.ndarray  # [V, 4, 4]
   intrinsics: np.ndarray      # [V, 3, 3]
   reference_index: int
+  masks: np.ndarray = None    # [V, S, S] foreground coverage in [0, 1] (ones without masks)
 
 
 def load_scene_arrays(path, image_size: int, target_set: str = "relit_gt") -> SceneArrays:
@@ -99,12 +100,23 @@ def load_scene_arrays(path, image_size: int, target_set: str = "relit_gt") -> Sc
                                    "(datagen SceneConfig.resolution), or lower train.image_size") from None
     return np.clip(small, 0.0, 1.0) * 2.0 - 1.0
 
+  masks = np.ones(inputs.images.shape[:3], np.float32) if inputs.masks is None else inputs.masks
   return SceneArrays(
       inputs=to_unit(inputs.images).astype(np.float32),
       targets=to_unit(targets.images).astype(np.float32),
       camera_to_world=inputs.camera_to_world.astype(np.float32),
       intrinsics=scale_intrinsics(inputs.intrinsics, factor),
-      reference_index=int(inputs.reference_index))
+      reference_index=int(inputs.reference_index),
+      masks=box_downsample(masks[..., None].astype(np.float32), image_size)[..., 0])
+
+
+def color_transferred(inputs: np.ndarray, masks: np.ndarray, reference: int) -> np.ndarray:
+  """inputs [V, S, S, 3] in [-1, 1] with each view's foreground matched to the reference's
+  per-channel mean and std (relight.baselines.color_transfer): the CPU-scale model's
+  conditioning images, so the network learns the shading, not the global colour."""
+  from relight import baselines
+  unit = np.clip((inputs + 1.0) / 2.0, 0.0, 1.0)
+  return (baselines.color_transfer(unit, masks, reference) * 2.0 - 1.0).astype(np.float32)
 
 
 def choose_views(num_views: int, reference: int, frames: int, rng: np.random.Generator) -> np.ndarray:
@@ -130,7 +142,7 @@ class SceneBatchIterator:
 
   def __init__(self, scene_paths, *, global_batch: int, frames: int, image_size: int,
                seed: int = 0, target_set: str = "relit_gt", process_index: int = 0,
-               process_count: int = 1, cache_size: int = 256):
+               process_count: int = 1, cache_size: int = 256, color_transfer: bool = False):
     self.scene_paths = [Path(p) for p in scene_paths]
     if not self.scene_paths:
       raise ValueError("a training dataset needs at least one scene")
@@ -147,6 +159,7 @@ class SceneBatchIterator:
     self.position = 0
     self._cache: dict[int, SceneArrays] = {}
     self._cache_size = cache_size
+    self.color_transfer = bool(color_transfer)
 
   # -- state
   def state(self) -> dict:
@@ -175,7 +188,10 @@ class SceneBatchIterator:
     arrays = self._scene(scene_index)
     rng = np.random.default_rng([self.seed, epoch, position, 1])
     views = choose_views(len(arrays.inputs), arrays.reference_index, self.frames, rng)
-    return {"inputs": arrays.inputs[views], "targets": arrays.targets[views],
+    inputs = arrays.inputs[views]
+    if self.color_transfer:  # views[0] is the reference
+      inputs = color_transferred(inputs, arrays.masks[views], 0)
+    return {"inputs": inputs, "targets": arrays.targets[views],
             "camera_to_world": arrays.camera_to_world[views], "intrinsics": arrays.intrinsics[views]}
 
   def _advance(self, epoch: int, position: int) -> tuple[int, int]:

@@ -14,7 +14,7 @@ import dataclasses
 import numpy as np
 
 from eval import metrics
-from eval.scene import load_scene, load_split
+from eval.scene import load_scene
 from relight import baselines
 from relight import data as data_lib
 
@@ -40,14 +40,11 @@ def load_groups(dataset, *, frames: int, image_size: int, max_scenes: int | None
   for path in paths:
     arrays = data_lib.load_scene_arrays(path, image_size)
     scene = load_scene(path, check_files=False)
-    split = load_split(scene, "train", color_space="srgb")
     others = [v for v in range(len(arrays.inputs)) if v != arrays.reference_index]
     views = [arrays.reference_index] + others[:frames - 1]
     if len(views) < frames:
       raise ValueError(f"{path}: {len(views)} training views, a group of {frames} needs more")
-    masks = np.ones(split.images.shape[:3], np.float32) if split.masks is None else split.masks
-    rows["masks"].append(data_lib.box_downsample(masks[..., None], image_size)[..., 0][views])
-    for k in ("inputs", "targets", "camera_to_world", "intrinsics"):
+    for k in ("inputs", "targets", "masks", "camera_to_world", "intrinsics"):
       rows[k].append(getattr(arrays, k)[views])
     names.append(scene.root.name)
     classes.append(scene.material_class)

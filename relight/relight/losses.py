@@ -12,7 +12,7 @@ BATCH_KEYS = ("target_latents", "cond_latents", "raymaps", "reference_map")
 
 
 def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, reference_weight=0.0,
-                   compute_dtype=jnp.float32):
+                   compute_dtype=jnp.float32, residual=False):
   """MSE on the schedule's target (epsilon or v) over all views.
 
   Args:
@@ -26,6 +26,10 @@ def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, reference_weight=0.
     drop_prob: probability per scene of masking the reference (CFG training).
     reference_weight: loss weight of the reference view (its target is its own
       input, so 0 by default: the views to relight carry the loss).
+    residual: diffuse target - cond (what relighting changes) instead of the target;
+      the sampler's result is then added to the conditioning latents
+      (relight.conditioning.relit_images). A model that has learned nothing returns its
+      input instead of the data set's mean image.
   Returns:
     loss, stats {"loss", "mse_nonref", "mse_ref", "drop_fraction"}.
   """
@@ -33,6 +37,8 @@ def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, reference_weight=0.
   if missing:
     raise ValueError(f"diffusion_loss: batch lacks {missing}")
   x0 = batch["target_latents"].astype(jnp.float32)
+  if residual:
+    x0 = x0 - batch["cond_latents"].astype(jnp.float32)
   b, n = x0.shape[:2]
   k_t, k_eps, k_drop = jax.random.split(rng, 3)
   t = 1.0 - jax.random.uniform(k_t, (b,))  # (0, 1]: never the noise-free end

@@ -202,6 +202,8 @@ class StepFns:
   vae_lpips_weight: float = 0.0
   vae_lpips_net: str = "alex"
   vae_lpips_params: object = None
+  denoiser_start: int = 0  # global step of the first denoiser step (the VAE stage's length)
+  residual_latents: bool = False  # diffuse target - cond latents (losses.diffusion_loss)
 
   def vae_lpips_fn(self):
     """(recon, images) in [-1, 1] -> [B] LPIPS, or None when the term is off."""
@@ -260,6 +262,8 @@ class StepFns:
     kwargs = {}
     if "compute_dtype" in inspect.signature(lib.diffusion_loss).parameters:
       kwargs["compute_dtype"] = self.compute_dtype
+    if self.residual_latents:
+      kwargs["residual"] = True
 
     def loss_fn(params):
       unet = nnx.merge(self.unet_graph, params, self.unet_rest)
@@ -271,7 +275,10 @@ class StepFns:
 
   def denoiser_step(self, state, batch, rng, lr, latent_scale):
     latent_batch = self.encode(state["vae"]["ema"], batch, latent_scale)
-    part, metrics = self.unet_update(state["unet"], latent_batch, rng, lr, state["step"])
+    # The UNet's EMA warms up from its own first step, not from the VAE stage's start: with
+    # the global step its warm-up was long over, and the EMA kept e^(-s/1000) of the random
+    # init s steps into the denoiser (a third after 1,000 steps at decay 0.999).
+    part, metrics = self.unet_update(state["unet"], latent_batch, rng, lr, state["step"] - self.denoiser_start)
     return dict(state, unet=part, step=state["step"] + 1), metrics
 
 
@@ -379,10 +386,13 @@ class HeldoutScorer:
   FIELDS = ("step", "stage", "frames", "train_seconds", "psnr", "identity_psnr", "color_transfer_psnr")
 
   def __init__(self, out: Path, dataset, *, every: int, frames: int, max_scenes: int, image_size: int,
-               sampler_steps: int, resume_step: int):
-    self.every, self.sampler_steps = int(every), int(sampler_steps)
+               sampler_steps: int, resume_step: int, color_transfer: bool = False, residual: bool = False):
+    self.every, self.sampler_steps, self.residual = int(every), int(sampler_steps), bool(residual)
     self.groups = heldout_lib.load_groups(dataset, frames=frames, image_size=image_size,
                                           max_scenes=max_scenes)
+    g = self.groups  # what the model is conditioned on (the baselines below use the raw inputs)
+    self.cond_inputs = np.stack([data_lib.color_transferred(x, m, 0) for x, m in zip(g.inputs, g.masks)]) \
+        if color_transfer else g.inputs
     self.baselines = {k: float(heldout_lib.group_psnr(v, self.groups).mean())
                       for k, v in heldout_lib.baseline_images(self.groups).items()}
     self.log = CsvLog(out / "heldout.csv", self.FIELDS, resume_step)
@@ -397,9 +407,9 @@ class HeldoutScorer:
     unet = nnx.merge(fns.unet_graph, state["unet"]["ema"], fns.unet_rest)
     vae = nnx.merge(fns.vae_graph, state["vae"]["ema"], fns.vae_rest)
     g = self.groups
-    relit = conditioning.relit_images(unet, vae, latent_scale, g.inputs, g.camera_to_world, g.intrinsics,
+    relit = conditioning.relit_images(unet, vae, latent_scale, self.cond_inputs, g.camera_to_world, g.intrinsics,
                                       steps=self.sampler_steps, guidance=1.0, sampler="ddim",
-                                      rng=jax.random.key(0), schedule=fns.schedule)
+                                      rng=jax.random.key(0), schedule=fns.schedule, residual=self.residual)
     value = float(heldout_lib.group_psnr(np.asarray(relit), g).mean())
     self.log.write(step=step, stage=stage, frames=frames, train_seconds=f"{train_seconds:.1f}",
                    psnr=f"{value:.3f}", identity_psnr=f"{self.baselines['identity']:.3f}",
@@ -466,7 +476,9 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
           num_devices: int | None = None, fsdp: int = 1, checkpoint_every: int = 100,
           max_to_keep: int = 2, async_checkpoints: bool = True, unet_config=None,
           vae_config=None, latent_scale_batches: int = 2, progress: bool = True,
-          stop_at_step: int | None = None, decoder_stage=None, heldout=None, heldout_every: int = 0,
+          stop_at_step: int | None = None, decoder_stage=None, color_transfer_inputs: bool = False,
+          residual_latents: bool = False,
+          heldout=None, heldout_every: int = 0,
           heldout_frames: int = 4, heldout_scenes: int = 8, heldout_sampler_steps: int = 1) -> dict:
   """Trains (or resumes) a run in `out`; returns {"step", "stage", "loss", ...}.
 
@@ -478,6 +490,11 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
   vae_lpips_weight: weight of an LPIPS term (eval's, net `vae_lpips_net`) in the
     VAE stage, next to L1 + KL; 0 leaves it out. Images must be >= 16 px (alex) or 32 px (vgg).
   stop_at_step: stop (with a checkpoint) after this global step; for tests/benches.
+  color_transfer_inputs: condition on the input images colour-transferred to the reference
+    (relight.data.color_transferred; the CLI does the same for a model trained so, from its
+    record), so the network learns the shading rather than the global colour.
+  residual_latents: the denoiser diffuses relit - input latents (losses.diffusion_loss's
+    residual), recorded so that sampling adds the input back (relight.conditioning).
   decoder_stage: optional last stage {"steps", "lr", "frames"}: fine-tunes the VAE decoder
     alone on MSE (the encoder and so the denoiser's latents stay as they are), as SD's
     MSE-tuned decoder; it raises the VAE ceiling of the relit images.
@@ -518,7 +535,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
 
   iterator = data_lib.SceneBatchIterator(
       scene_paths, global_batch=batch_size, frames=plan.stages[0].frames, image_size=image_size,
-      seed=seed, process_index=jax.process_index(), process_count=jax.process_count())
+      seed=seed, process_index=jax.process_index(), process_count=jax.process_count(),
+      color_transfer=color_transfer_inputs)
 
   # Models and state: built concretely (tiny) then laid out on the mesh.
   unet, vae = build_models(unet_config, vae_config, seed)
@@ -531,7 +549,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
   fns = StepFns(unet_graph, unet_rest, vae_graph, vae_rest, vae_tx, unet_tx,
                 lib.NoiseSchedule(), ema_decay, kl_weight, drop_prob, dtype,
                 vae_lpips_weight=float(vae_lpips_weight), vae_lpips_net=vae_lpips_net,
-                vae_lpips_params=lpips_params)
+                vae_lpips_params=lpips_params, denoiser_start=vae_stage.steps,
+                residual_latents=bool(residual_latents))
 
   checkpointer = ckpt_lib.Checkpointer(out / "checkpoints", save_every=checkpoint_every,
                                        max_to_keep=max_to_keep, use_async=async_checkpoints)
@@ -557,7 +576,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
     else:
       scorer = HeldoutScorer(out, heldout, every=heldout_every, frames=heldout_frames,
                              max_scenes=heldout_scenes, image_size=image_size,
-                             sampler_steps=heldout_sampler_steps, resume_step=start)
+                             sampler_steps=heldout_sampler_steps, resume_step=start,
+                             color_transfer=color_transfer_inputs, residual=residual_latents)
   step, loss, stopped = start, float("nan"), None
   end = plan.total_steps if stop_at_step is None else min(plan.total_steps, stop_at_step)
   try:
@@ -606,7 +626,9 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
           bar.set_postfix(**postfix)
         record = {"stage": k, "latent_scale": latent_scale, "data": iterator.state(),
                   "frames": stage.frames, "unet_config": _config_dict(unet_config),
-                  "vae_config": _config_dict(vae_config), "image_size": image_size}
+                  "vae_config": _config_dict(vae_config), "image_size": image_size,
+                  "color_transfer_inputs": bool(color_transfer_inputs),
+                  "residual_latents": bool(residual_latents)}
         if stop.agreed():
           checkpointer.save(step, state, record, force=True)
           checkpointer.wait()
