@@ -24,7 +24,7 @@ from eval.toy_scene import write_toy_scene
 pytestmark = pytest.mark.xdist_group("bad_inputs")
 
 REPO = Path(__file__).resolve().parents[1]
-TINY_EXPORT = REPO / "relight" / "checkpoints" / "tiny"
+SHIPPED_EXPORT = REPO / "relight" / "checkpoints" / "cpu64"
 NERFCAST_GIN = [str(REPO / "gin_configs/nerfcast/cpu_small.gin"), str(REPO / "gin_configs/nerfcast/test_tiny.gin")]
 
 
@@ -82,8 +82,8 @@ def _edit_json(src: Path, dst: Path, name: str, edit) -> Path:
 def _export_variant(dst: Path, record: str | None = None, truncate: bool = False) -> Path:
   dst.mkdir()
   (dst / "relight_export.json").write_text(record if record is not None
-                                           else (TINY_EXPORT / "relight_export.json").read_text())
-  params = (TINY_EXPORT / "params.npz").read_bytes()
+                                           else (SHIPPED_EXPORT / "relight_export.json").read_text())
+  params = (SHIPPED_EXPORT / "params.npz").read_bytes()
   (dst / "params.npz").write_bytes(params[:4096] if truncate else params)
   return dst
 
@@ -191,7 +191,7 @@ T = "relight.train"
 TINY_TRAIN = str(REPO / "gin_configs/relight/tiny_cpu.gin")
 GOOD_DG = ["--gin_param", "SceneConfig.num_train = 1", "--gin_param", "SceneConfig.num_test = 0",
            "--gin_param", "SceneConfig.resolution = 8", "--gin_param", "SceneConfig.spp = 1"]
-RELIGHT = ["relight", "--checkpoint", str(TINY_EXPORT), "--scene", S, "--no-progress"]
+RELIGHT = ["relight", "--checkpoint", str(SHIPPED_EXPORT), "--scene", S, "--no-progress"]
 NC = ["--scene", S, "--no_progress", "--gin_configs", *NERFCAST_GIN]
 UNWRITABLE = "/proc/mvrelight_no_such_dir"  # nothing can be created under /proc, even as root
 
@@ -372,9 +372,9 @@ CASES = [
     ("rl-out-user", R, [*RELIGHT, "--out", "{user}"], "user", ["{user}", "--overwrite"]),
     ("rl-out-file", R, [*RELIGHT, "--out", "{file}"], "file", ["{file}", "not a folder"]),
     ("rl-out-under-file", R, [*RELIGHT, "--out", "{file}/relit"], "file", ["{file}", "is a file"]),
-    ("rl-scene-missing", R, ["relight", "--checkpoint", str(TINY_EXPORT), "--scene", "{missing}", "--out",
+    ("rl-scene-missing", R, ["relight", "--checkpoint", str(SHIPPED_EXPORT), "--scene", "{missing}", "--out",
                              "{missing}_out"], "missing", ["{missing}"]),
-    ("rl-scene-width-text", R, ["relight", "--checkpoint", str(TINY_EXPORT), "--scene", "{strwidth}", "--out",
+    ("rl-scene-width-text", R, ["relight", "--checkpoint", str(SHIPPED_EXPORT), "--scene", "{strwidth}", "--out",
                                 "{missing}"], "missing", ["{strwidth}/scene.json", "width"]),
     ("rl-checkpoint-missing", R, ["relight", "--checkpoint", "{missing}", "--scene", S, "--out", "{empty}/x"],
      "empty", ["{missing}"]),
