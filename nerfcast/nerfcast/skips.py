@@ -1,14 +1,27 @@
 """Leave out what a scene does not need, and log each thing left out.
 
+Skips change defaults only: a model field the gin config binds by name (a variant
+file such as full.gin, or a --gin_bindings line) is kept as named, whatever a rule
+says, and the declined rule is logged. Every skip that fires is logged as a warning,
+returned (nerfcast.train writes it into run_info.json) and shown in sweep reports.
+
 Rules (each one a gin knob of `SkipConfig`, on by default):
-* Diffuse scenes skip the secondary cone casting (`cast_reflections=False`):
-  a scene marked `material_class == "standard"`, or an "unknown" one measured
-  as diffuse. The measurement is a heuristic on the training images, chosen
-  here because the paper leaves it open: a glossy or mirror object shows
-  highlights and reflected detail far brighter than its typical pixel, so we
-  take the ratio of the 99.5th percentile of luminance to the median within the
-  object mask (the whole image without masks); below `diffuse_peak_ratio` the
-  scene counts as diffuse. A "shiny" scene is never measured.
+* Diffuse scenes skip the secondary cone casting (`cast_reflections=False`), only
+  when diffuse is established, never on a guess: a scene whose provenance lists
+  its materials (datagen's `asset.parts[].material.kind`) is diffuse when every
+  material is "diffuse"; one marked "shiny" never is; otherwise (marked "standard"
+  or "unknown", materials not known) the training images are measured. A glossy,
+  metal or mirror object shows highlights and reflected detail far brighter than
+  its typical pixel, so we take, per training image, the ratio of the 99.5th
+  percentile of luminance to the median within the object mask, in linear HDR
+  (the frames' `linear` EXRs where they have them), and call the scene diffuse
+  when the largest ratio is below `diffuse_peak_ratio`. Display images with more
+  than `max_clipped_fraction` of saturated pixels cannot show a highlight's
+  height: unsure. Unsure means cones stay on. Measured on datagen renders
+  (tests/nerfcast/test_skips_materials.py): diffuse objects reach ratios of 3-4,
+  metals of roughness <= 0.5 and mirrors 6 to 10^4, so the default 3.0 errs on
+  the side of keeping cones. A metal of roughness ~1 is optically diffuse by this
+  measure; its datagen provenance (a conductor) keeps its cones.
 * Masks turn on the bounded object box (`bounded_box=True`) and the known
   background (the data composites images over `DataConfig.background`).
 * Inputs all lit alike (`Scene.lit_alike()`, or a fitted image set that is lit
@@ -35,6 +48,7 @@ class SkipConfig:
   skip_cone_casting_if_diffuse: bool = True
   measure_diffuse: bool = True
   diffuse_peak_ratio: float = 3.0
+  max_clipped_fraction: float = 0.01
   bounded_box_if_masks: bool = True
   no_embeddings_if_lit_alike: bool = True
 
@@ -54,38 +68,109 @@ def peak_ratio(images: np.ndarray, masks: np.ndarray | None) -> float:
   return float(np.percentile(values, 99.5) / max(median, 1e-6))
 
 
-def _replace(config, messages: list[str], field: str, value, why: str):
+def named_fields(config) -> frozenset[str]:
+  """Fields of `config` that the parsed gin config binds by name (a variant's choices)."""
+  cls = type(config).__name__
+  named = set()
+  for f in dataclasses.fields(config):
+    try:
+      gin.query_parameter(f"{cls}.{f.name}")
+    except ValueError:  # not bound (or the class not configured at all)
+      continue
+    named.add(f.name)
+  return frozenset(named)
+
+
+def _replace(config, messages: list[str], named, field: str, value, why: str):
   names = {f.name for f in dataclasses.fields(config)}
   if field not in names or getattr(config, field) == value:
+    return config
+  if field in named:
+    log.info("skip declined: %s stays %r as the config names it (the rule would set %r: %s)",
+             field, getattr(config, field), value, why)
     return config
   messages.append(f"{field}={value!r}: {why}")
   return dataclasses.replace(config, **{field: value})
 
 
+def scene_materials(scene) -> list[str] | None:
+  """The material kinds the scene's provenance lists (datagen scenes), or None if unknown."""
+  parts = (scene.provenance.get("asset") or {}).get("parts") if isinstance(scene.provenance, dict) else None
+  kinds = [(p.get("material") or {}).get("kind") for p in parts or []]
+  return kinds if kinds and all(kinds) else None
+
+
+def _linear_train_images(data) -> tuple[np.ndarray, np.ndarray | None, bool]:
+  """(images, masks, hdr): the training frames' own linear EXRs when all have one, else
+  their images in linear colour (display-referred: clipped at 1)."""
+  from eval import imageio
+  from eval import scene as scene_lib
+  scene = data.scene
+  frames = scene.frames_in("train")
+  masks = data.train_split.masks
+  if all("linear" in f.aovs for f in frames):
+    hdr = np.stack([imageio.read_image(scene.root / f.aovs["linear"])[..., :3] for f in frames])
+    if masks is None or hdr.shape[:3] == masks.shape:
+      return hdr, masks, True
+  split = scene_lib.load_split(scene, "train", color_space="linear")
+  return split.images, split.masks, False
+
+
+def measure_diffuse(images, masks, hdr: bool, skip_config: SkipConfig) -> tuple[str, str]:
+  """("diffuse" | "not shown diffuse" | "unsure", why) from the per-image peak ratios."""
+  if not hdr:
+    lum_max = np.max(images, axis=-1)
+    inside = lum_max[masks > 0.5] if masks is not None else lum_max.reshape(-1)
+    clipped = float(np.mean(inside >= 0.99)) if inside.size else 1.0
+    if clipped > skip_config.max_clipped_fraction:
+      return "unsure", f"{clipped:.1%} of the object's pixels are saturated: highlights cannot be measured"
+  ratios = [peak_ratio(images[k:k + 1], None if masks is None else masks[k:k + 1]) for k in range(len(images))]
+  ratio = max(ratios) if ratios else float("inf")
+  what = f"largest peak/median luminance over the views {ratio:.2f}{' (HDR)' if hdr else ''}"
+  if ratio < skip_config.diffuse_peak_ratio:
+    return "diffuse", f"{what} < {skip_config.diffuse_peak_ratio}"
+  return "not shown diffuse", f"{what} >= {skip_config.diffuse_peak_ratio}"
+
+
+def diffuse_verdict(data, skip_config: SkipConfig) -> tuple[str, str]:
+  """("diffuse" | "not diffuse" | "unsure", why): the evidence for dropping cone casting."""
+  scene = data.scene
+  kinds = scene_materials(scene)
+  if kinds is not None:
+    if all(k == "diffuse" for k in kinds):
+      return "diffuse", f"every material of the scene's asset is diffuse ({sorted(set(kinds))})"
+    return "not diffuse", f"the scene's asset has non-diffuse materials ({sorted(set(kinds))})"
+  if scene.material_class == "shiny":
+    return "not diffuse", "scene is marked material_class='shiny'"
+  if not skip_config.measure_diffuse:
+    if scene.material_class == "standard":
+      return "diffuse", "scene is marked material_class='standard' (not measured)"
+    return "unsure", "materials unknown and measure_diffuse is off"
+  verdict, why = measure_diffuse(*_linear_train_images(data), skip_config)
+  return verdict, f"scene marked {scene.material_class!r}, materials unknown, measured: {why}"
+
+
 def apply_skips(model_config, data, skip_config: SkipConfig | None = None):
   """Returns (model_config with skips applied, list of logged skip messages).
 
-  data: a nerfcast.data.SceneData (its scene, training images and masks).
+  data: a nerfcast.data.SceneData (its scene, training images and masks). Fields the
+  parsed gin config binds by name are never changed (see the module doc).
   """
   skip_config = skip_config or SkipConfig()
   messages: list[str] = []
   if not skip_config.enabled:
     return model_config, messages
   scene = data.scene
-  if skip_config.skip_cone_casting_if_diffuse:
-    if scene.material_class == "standard":
-      model_config = _replace(model_config, messages, "cast_reflections", False,
-                              "scene is marked material_class='standard' (diffuse): no cone casting")
-    elif scene.material_class == "unknown" and skip_config.measure_diffuse:
-      ratio = peak_ratio(data.train_split.images, data.train_split.masks)
-      if ratio < skip_config.diffuse_peak_ratio:
-        model_config = _replace(model_config, messages, "cast_reflections", False,
-                                f"scene measured as diffuse (peak/median luminance {ratio:.2f} < "
-                                f"{skip_config.diffuse_peak_ratio}): no cone casting")
-      else:
-        log.info("scene measured as shiny (peak/median luminance %.2f): cone casting kept", ratio)
+  named = named_fields(model_config)
+  if skip_config.skip_cone_casting_if_diffuse and getattr(model_config, "cast_reflections", False):
+    verdict, why = diffuse_verdict(data, skip_config)
+    if verdict == "diffuse":
+      model_config = _replace(model_config, messages, named, "cast_reflections", False,
+                              f"scene is diffuse ({why}): no cone casting")
+    else:
+      log.info("cone casting kept: %s (%s)", verdict, why)
   if skip_config.bounded_box_if_masks and data.has_masks:
-    model_config = _replace(model_config, messages, "bounded_box", True,
+    model_config = _replace(model_config, messages, named, "bounded_box", True,
                             "training frames have masks: bounded object box and known background "
                             "instead of scene contraction")
   # A scene harmonized by relight carries the reference's illumination id on every
@@ -101,7 +186,7 @@ def apply_skips(model_config, data, skip_config: SkipConfig | None = None):
   elif scene.lit_alike() and not harmonized:
     lit_alike = f"all training frames share illumination {scene.illumination_ids()[0]!r}"
   if skip_config.no_embeddings_if_lit_alike and lit_alike:
-    model_config = _replace(model_config, messages, "appearance", "none", f"{lit_alike}: no per-image embeddings")
+    model_config = _replace(model_config, messages, named, "appearance", "none", f"{lit_alike}: no per-image embeddings")
   for m in messages:
     log.warning("skip: %s", m)
   return model_config, messages

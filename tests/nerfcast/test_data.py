@@ -71,11 +71,23 @@ def test_skips_follow_the_scene_and_are_logged(toy, tmp_path, caplog):
   import shutil
   data = data_lib.SceneData(toy)
   cfg = NerfCastConfig(appearance="shading_embedding", cast_reflections=True, bounded_box=False)
-  with caplog.at_level("WARNING", logger="nerfcast.skips"):
+  # The toy sphere is marked 'standard' but has Blinn-Phong highlights (saturated in its
+  # PNGs): a label is no evidence, the measurement is unsure, so cone casting stays.
+  with caplog.at_level("INFO", logger="nerfcast.skips"):
     out, messages = skips.apply_skips(cfg, data)
-  assert out.cast_reflections is False and out.bounded_box is True
+  assert out.cast_reflections is True and out.bounded_box is True
+  assert "cone casting kept: unsure" in caplog.text and "saturated" in caplog.text
   assert out.appearance == "shading_embedding"  # the toy frames are lit differently
-  assert len(messages) == 2 and all(m in caplog.text for m in messages)
+  assert len(messages) == 1 and all(m in caplog.text for m in messages)
+  # The same scene declaring a diffuse material (as datagen's provenance does): no cones.
+  root = tmp_path / "diffuse"
+  shutil.copytree(toy, root)
+  scene = load_scene(root)
+  scene.provenance["asset"] = {"parts": [{"material": {"kind": "diffuse"}}]}
+  save_scene(scene)
+  data = data_lib.SceneData(root)
+  out, messages = skips.apply_skips(cfg, data)
+  assert out.cast_reflections is False and any("every material" in m for m in messages)
   # Disabled: nothing changes.
   same, none = skips.apply_skips(cfg, data, skips.SkipConfig(enabled=False))
   assert same == cfg and none == []
@@ -96,6 +108,37 @@ def test_skips_follow_the_scene_and_are_logged(toy, tmp_path, caplog):
   out, messages = skips.apply_skips(cfg, data_lib.SceneData(root))
   assert out.appearance == "shading_embedding"
   assert not any("illumination" in m for m in messages)
+
+
+def test_a_variant_named_in_gin_runs_as_named(toy, tmp_path, caplog):
+  # A diffuse scene fit on its relit_gt set: both the cone and the embeddings rule apply,
+  # but full.gin names cast_reflections and appearance, so only the unnamed box changes.
+  import shutil
+  from pathlib import Path
+  from nerfcast import train as train_lib
+  root = tmp_path / "named"
+  shutil.copytree(toy, root)
+  scene = load_scene(root)
+  scene.provenance["asset"] = {"parts": [{"material": {"kind": "diffuse"}}]}
+  for f in scene.frames:
+    if f.split == "train":
+      f.extra_images = {"relit_gt": f.image}
+  save_scene(scene)
+  data = data_lib.SceneData(root, data_lib.DataConfig(image_set="relit_gt"))
+  gin_dir = Path(__file__).resolve().parents[2] / "gin_configs" / "nerfcast"
+  try:
+    train_lib.parse_gin([gin_dir / "cpu_small.gin", gin_dir / "full.gin"])
+    with caplog.at_level("INFO", logger="nerfcast.skips"):
+      out, messages = skips.apply_skips(NerfCastConfig(), data)
+    assert out.cast_reflections is True and out.appearance == "shading_embedding"
+    assert [m.split("=")[0] for m in messages] == ["bounded_box"]
+    assert caplog.text.count("skip declined") == 2
+    # Without a variant file the same rules change the defaults.
+    train_lib.parse_gin([gin_dir / "cpu_small.gin"])
+    out, messages = skips.apply_skips(NerfCastConfig(), data)
+    assert out.cast_reflections is False and out.appearance == "none" and len(messages) == 3
+  finally:
+    train_lib.parse_gin([], [])
 
 
 def test_ground_truth_relit_set_drops_embeddings(toy, tmp_path):

@@ -196,7 +196,8 @@ def test_run_writes_config_metrics_and_plot(toy, tmp_path):
   assert "TrainConfig.max_steps = 6" in config and "DataConfig.color_space" in config
   import json
   info = json.loads((run / "run_info.json").read_text())
-  assert any("cast_reflections" in s for s in info["skips"])  # toy scene is marked 'standard'
+  # The toy is marked 'standard' but has highlights: a label alone drops no cone casting.
+  assert not any("cast_reflections" in s for s in info["skips"])
   assert any("bounded_box" in s for s in info["skips"])       # and has masks
   assert _finished_steps(run) == [3, 6]
   train_lib.parse_gin([], [])

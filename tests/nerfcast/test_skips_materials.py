@@ -1,0 +1,101 @@
+"""The cone-casting skip on real renders: never a metal or a mirror called diffuse.
+
+datagen renders a sphere and a bumpy blob in several materials and roughnesses (24 px,
+4 views, each under its own lighting). The skip decides from the scene's provenance
+(its materials) when it has one, else by measuring the images; when unsure, cones stay on.
+"""
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from eval.scene import load_scene, save_scene
+from nerfcast import data as data_lib
+from nerfcast import skips
+from nerfcast.model import NerfCastConfig
+
+if os.environ.get("CI") != "true":
+  pytest.importorskip("mitsuba", reason="datagen's renderer (mitsuba) is not installed")
+
+from datagen import assets, materials as mat  # noqa: E402
+from datagen.config import SceneConfig  # noqa: E402
+from datagen.render import Renderer  # noqa: E402
+from datagen.scene_writer import write_scene  # noqa: E402
+
+METALS = {  # name: (material, roughness <= 0.5: the measurement alone must see it too)
+    "al_smooth": (mat.Material("conductor", (1, 1, 1), roughness=0.02, conductor="Al"), True),
+    "al_rough": (mat.Material("conductor", (1, 1, 1), roughness=0.5, conductor="Al"), True),
+    "au_glossy": (mat.Material("conductor", (1, 1, 1), roughness=0.3, conductor="Au"), True),
+    "cu_matte": (mat.Material("conductor", (1, 1, 1), roughness=1.0, conductor="Cu"), False),
+    "mirror": (mat.mirror(), True),
+}
+OTHERS = {"diffuse_grey": mat.Material("diffuse", (0.7, 0.7, 0.7)),
+          "diffuse_red": mat.Material("diffuse", (0.7, 0.1, 0.1)),
+          "plastic_glossy": mat.Material("plastic", (0.5, 0.5, 0.5), roughness=0.05)}
+
+
+def _asset(shape, material):
+  if shape == "sphere":
+    return assets.sphere_asset(material)
+  v, f, _ = assets._shape_mesh("bumpy", np.random.default_rng(0))  # noqa: SLF001
+  return assets.normalise(assets.Asset("bumpy", [assets.Part(material, vertices=v, faces=f)]))
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+  root = tmp_path_factory.mktemp("materials")
+  renderer = Renderer(None, max_depth=4)
+  cfg = SceneConfig(num_train=4, num_test=0, resolution=24, spp=8, extra_sets=(), env_height=32)
+  out = {}
+  for shape in ("sphere", "bumpy"):
+    for name, material in {**{k: m for k, (m, _) in METALS.items()}, **OTHERS}.items():
+      folder = root / f"{shape}_{name}"
+      write_scene(cfg, folder, seed=3, renderer=renderer, asset=_asset(shape, material))
+      out[(shape, name)] = folder
+  return out
+
+
+def _without_materials(folder, tmp_path, hdr=True):
+  """A copy whose provenance no longer says what it is made of (an imported capture)."""
+  copy = tmp_path / f"{folder.name}_unknown{'' if hdr else '_ldr'}"
+  shutil.copytree(folder, copy)
+  scene = load_scene(copy)
+  scene.provenance.pop("asset")
+  scene.material_class = "unknown"
+  if not hdr:
+    for f in scene.frames:
+      f.aovs.pop("linear", None)
+  save_scene(scene)
+  return copy
+
+
+def _verdict(folder):
+  return skips.diffuse_verdict(data_lib.SceneData(folder, load_test=False), skips.SkipConfig())
+
+
+def test_materials_in_the_provenance_decide(scenes):
+  for (shape, name), folder in scenes.items():
+    verdict, why = _verdict(folder)
+    assert verdict == ("diffuse" if name.startswith("diffuse") else "not diffuse"), (shape, name, why)
+  # Through the rule itself: a metal keeps its cones, a diffuse object loses them.
+  cfg = NerfCastConfig(cast_reflections=True)
+  metal, _ = skips.apply_skips(cfg, data_lib.SceneData(scenes[("sphere", "al_rough")], load_test=False))
+  grey, messages = skips.apply_skips(cfg, data_lib.SceneData(scenes[("sphere", "diffuse_grey")], load_test=False))
+  assert metal.cast_reflections is True
+  assert grey.cast_reflections is False and any("cast_reflections" in m for m in messages)
+
+
+def test_measurement_never_calls_a_metal_or_mirror_diffuse(scenes, tmp_path):
+  for (shape, name), folder in scenes.items():
+    verdict, why = _verdict(_without_materials(folder, tmp_path))
+    assert "(HDR)" in why, why  # measured on the unclipped linear EXRs datagen writes
+    if METALS.get(name, (None, False))[1]:
+      assert verdict != "diffuse", (shape, name, why)
+
+
+def test_display_images_with_saturated_highlights_are_unsure(scenes, tmp_path):
+  # Without the linear EXRs the 8-bit images clip every highlight at 1: cones stay on.
+  for name in ("mirror", "al_rough", "diffuse_grey"):
+    verdict, why = _verdict(_without_materials(scenes[("sphere", name)], tmp_path, hdr=False))
+    assert verdict == "unsure" and "saturated" in why, (name, why)
