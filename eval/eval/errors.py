@@ -12,3 +12,6 @@ class InputError(ValueError):
     self.path = os.fspath(path) if path is not None else "<input>"
     self.problem = problem
     super().__init__(f"{self.path}: {problem}")
+
+  def __reduce__(self):  # pickles (across processes, e.g. from a Ray worker) with its two fields
+    return type(self), (self.path, self.problem)

@@ -5,6 +5,10 @@ Input: one or more results dicts as `eval.cli` writes them (results.json), each 
   {"psnr", "ssim", "lpips"}, ...}}}
 The split group of a scene is its material class ("standard", "shiny", ...). Group means
 average the per-scene means (every scene weighs the same, as papers report).
+Several seeds: a method may carry `"seeds": [{"seed", "psnr", "ssim", "lpips"}, ...]` (its
+"mean" then being their mean); with two or more, every cell reads `mean ± sd`, the sample
+standard deviation over seeds (of the per-seed group means for a group's mean row, over
+the seeds every scene of the group has), and the CSV gets `*_sd` and `seeds` columns.
 Tables built from results of different protocols are refused: those numbers do not compare.
 """
 import csv
@@ -43,21 +47,40 @@ def protocol_line(protocol: dict) -> str:
 
 
 def scene_rows(results: list[dict]) -> list[dict]:
-  """Flat rows {group, scene, method, psnr, ssim, lpips} plus one mean row per group/method."""
+  """Flat rows {group, scene, method, psnr, ssim, lpips, <metric>_sd, seeds} plus one mean
+  row per group/method (`seeds`: {metric: {seed: value}}, empty for a single run)."""
   rows = []
   for r in results:
     group = r["scene"].get("material_class") or "unknown"
     for method, res in r["methods"].items():
-      rows.append({"group": group, "scene": r["scene"]["name"], "method": method,
-                   **{k: res["mean"].get(k) for k, *_ in METRICS}})
+      seeds = {k: {s["seed"]: s[k] for s in res.get("seeds", []) if s.get(k) is not None}
+               for k, *_ in METRICS}
+      rows.append(_with_spread({"group": group, "scene": r["scene"]["name"], "method": method,
+                                **{k: res["mean"].get(k) for k, *_ in METRICS}}, seeds))
   means = []
   for group in groups_of(rows):
     for method in methods_of(rows):
       members = [x for x in rows if x["group"] == group and x["method"] == method]
       if members:
-        means.append({"group": group, "scene": MEAN, "method": method,
-                      **{k: _mean([x[k] for x in members]) for k, *_ in METRICS}})
+        means.append(_with_spread({"group": group, "scene": MEAN, "method": method,
+                                   **{k: _mean([x[k] for x in members]) for k, *_ in METRICS}},
+                                  {k: _seed_means([x["seeds"][k] for x in members]) for k, *_ in METRICS}))
   return rows + means
+
+
+def _with_spread(row: dict, seeds: dict) -> dict:
+  """Adds <metric>_sd (None below two seeds) and the per-seed values."""
+  for k, *_ in METRICS:
+    values = list(seeds[k].values())
+    row[f"{k}_sd"] = float(np.std(values, ddof=1)) if len(values) >= 2 else None
+  row["seeds"] = seeds
+  return row
+
+
+def _seed_means(per_scene: list[dict]) -> dict:
+  """{seed: mean over scenes} over the seeds every scene has (none if a scene has none)."""
+  common = set.intersection(*(set(s) for s in per_scene)) if per_scene else set()
+  return {seed: float(np.mean([s[seed] for s in per_scene])) for seed in sorted(common)}
 
 
 def _mean(values):
@@ -78,8 +101,14 @@ def methods_of(rows):
   return seen
 
 
-def _fmt(value, fmt):
-  return "–" if value is None else fmt.format(value)
+def _fmt(value, fmt, sd=None):
+  if value is None:
+    return "–"
+  return fmt.format(value) + ("" if sd is None else " ± " + fmt.format(sd))
+
+
+def _cell(row, key, fmt):
+  return _fmt(row[key], fmt, row.get(f"{key}_sd"))
 
 
 def _best(rows, key, arrow):
@@ -106,7 +135,7 @@ def summary_cells(rows: list[dict], groups, methods,
       row = _mean_row(rows, g, method)
       for key, _, arrow, fmt in METRICS:
         value = None if row is None else row[key]
-        cells.append((missing if value is None else fmt.format(value),
+        cells.append((missing if value is None else _cell(row, key, fmt),
                       value is not None and value == _best(means[g], key, arrow)))
     out.append((method, cells))
   return out
@@ -128,7 +157,7 @@ def markdown(results: list[dict]) -> str:
     for r in [r for r in rows if r["group"] == g]:
       scene = "**mean**" if r["scene"] == MEAN else r["scene"]
       out.append(f"| {scene} | {r['method']} | "
-                 + " | ".join(_fmt(r[k], fmt) for k, _, _, fmt in METRICS) + " |")
+                 + " | ".join(_cell(r, k, fmt) for k, _, _, fmt in METRICS) + " |")
   return "\n".join(out) + "\n"
 
 
@@ -148,7 +177,7 @@ def html(results: list[dict]) -> str:
           "<tr><th>Group</th><th>Scene</th><th>Method</th><th>PSNR↑</th><th>SSIM↑</th><th>LPIPS↓</th></tr>"]
   for r in rows:
     scene = "<b>mean</b>" if r["scene"] == MEAN else escape(r["scene"])
-    tds = "".join(f"<td>{_fmt(r[k], fmt)}</td>" for k, _, _, fmt in METRICS)
+    tds = "".join(f"<td>{_cell(r, k, fmt)}</td>" for k, _, _, fmt in METRICS)
     out.append(f"<tr><td>{escape(r['group'])}</td><td>{scene}</td><td>{escape(r['method'])}</td>{tds}</tr>")
   out.append("</table>")
   return "\n".join(out) + "\n"
@@ -160,12 +189,14 @@ def csv_text(results: list[dict]) -> str:
   buf = io.StringIO()
   writer = csv.writer(buf, lineterminator="\n")
   writer.writerow(["group", "scene", "method", "psnr", "ssim", "lpips", "protocol",
-                   "protocol_params"])
+                   "protocol_params", "psnr_sd", "ssim_sd", "lpips_sd", "seeds"])
   params = json.dumps(protocol, sort_keys=True)
+  num = lambda v: "" if v is None else f"{v:.6g}"  # noqa: E731
   for r in scene_rows(results):
-    writer.writerow([r["group"], r["scene"], r["method"]]
-                    + ["" if r[k] is None else f"{r[k]:.6g}" for k, *_ in METRICS]
-                    + [protocol["name"], params])
+    seeds = sorted(set().union(*(r["seeds"][k] for k, *_ in METRICS)))
+    writer.writerow([r["group"], r["scene"], r["method"]] + [num(r[k]) for k, *_ in METRICS]
+                    + [protocol["name"], params] + [num(r[f"{k}_sd"]) for k, *_ in METRICS]
+                    + [" ".join(map(str, seeds))])
   return buf.getvalue()
 
 
@@ -194,8 +225,11 @@ def latex(results: list[dict]) -> str:
   out.append(" & ".join(["Method"] + [f"{name}{arrows[arrow]}" for _ in groups
                                       for _, name, arrow, _ in METRICS]) + r" \\")
   out.append(r"\midrule")
+  def tex(text):  # mean ± sd -> mean with a small \pm sd
+    mean, sep, sd = text.partition(" ± ")
+    return mean + (rf"{{\scriptsize$\pm${sd}}}" if sep else "")
   for method, cells in summary_cells(rows, groups, methods, missing="--"):
-    texts = [_tex_escape(method)] + [rf"\textbf{{{t}}}" if best else t for t, best in cells]
+    texts = [_tex_escape(method)] + [rf"\textbf{{{tex(t)}}}" if best else tex(t) for t, best in cells]
     out.append(" & ".join(texts) + r" \\")
   out += [r"\bottomrule", r"\end{tabular}"]
   return "\n".join(out) + "\n"

@@ -7,6 +7,7 @@ killed pipeline resumes at the first unfinished step. Each step's output goes to
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -19,7 +20,24 @@ from eval.atomic import atomic_write_text
 
 
 class StepFailed(RuntimeError):
-  pass
+  """A step's command exited non-zero; `code` is its exit status (2: bad input, see eval.errors)."""
+
+  def __init__(self, message: str, code: int | None = None):
+    super().__init__(message)
+    self.code = code
+
+
+def _die_with_parent() -> None:
+  """Runs in the child before exec: SIGKILL it when the process that started it dies.
+
+  A sweep worker killed with kill -9 must not leave its training subprocess running
+  (and writing into the job folder) behind it: a rerun would then race it.
+  """
+  import ctypes
+  import signal
+  PR_SET_PDEATHSIG = 1
+  with contextlib.suppress(OSError, AttributeError):
+    ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
 
 
 def python_module(module: str, *args) -> list[str]:
@@ -28,7 +46,7 @@ def python_module(module: str, *args) -> list[str]:
 
 
 def run_step(run_dir: Path, name: str, action: Sequence[str] | Callable[[], object], *,
-             outputs: Sequence[Path] = (), env: dict | None = None) -> bool:
+             outputs: Sequence[Path] = (), env: dict | None = None, cwd: Path | None = None) -> bool:
   """Runs a step unless its marker exists and its outputs are present.
 
   Returns True if the step ran now, False if it was already complete.
@@ -48,7 +66,8 @@ def run_step(run_dir: Path, name: str, action: Sequence[str] | Callable[[], obje
       f.write("$ " + " ".join(map(str, action)) + "\n")
       f.flush()
       proc = subprocess.Popen(list(map(str, action)), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                              env={**os.environ, **(env or {})}, text=True, bufsize=1)
+                              env={**os.environ, **(env or {})}, text=True, bufsize=1, cwd=cwd,
+                              preexec_fn=_die_with_parent if sys.platform == "linux" else None)
       for line in proc.stdout:
         f.write(line)
         # Progress bars redraw with \r; show the step's own summary lines only.
@@ -57,7 +76,7 @@ def run_step(run_dir: Path, name: str, action: Sequence[str] | Callable[[], obje
       code = proc.wait()
     if code != 0:
       tail = "".join(open(log).readlines()[-25:])
-      raise StepFailed(f"step {name!r} failed with exit code {code}; last lines of {log}:\n{tail}")
+      raise StepFailed(f"step {name!r} failed with exit code {code}; last lines of {log}:\n{tail}", code)
   seconds = time.time() - start
   atomic_write_text(marker, json.dumps({"seconds": seconds, "finished": time.time()}))
   print(f"[{name}] done in {seconds:.1f} s", flush=True)

@@ -30,6 +30,31 @@ def three_scenes():
           fake_results("teapot", "shiny", {"ours": (25.0, 0.70, 0.30), "base": (26.0, 0.75, 0.25)})]
 
 
+def seeded(scene, group, per_seed):
+  """Results of one method over seeds: per_seed = {seed: (psnr, ssim, lpips)}."""
+  seeds = [{"seed": k, **dict(zip(("psnr", "ssim", "lpips"), v))} for k, v in per_seed.items()]
+  mean = {m: float(np.mean([s[m] for s in seeds])) for m in ("psnr", "ssim", "lpips")}
+  return {"scene": {"name": scene, "material_class": group}, "protocol": PROTO,
+          "methods": {"ours": {"mean": mean, "seeds": seeds}}}
+
+
+def test_spread_over_seeds():
+  # Group mean per seed: seed 0 (30+20)/2 = 25, seed 1 (32+24)/2 = 28 -> 26.5 ± sd(25, 28).
+  results = [seeded("a", "shiny", {0: (30.0, 0.9, 0.1), 1: (32.0, 0.9, 0.1)}),
+             seeded("b", "shiny", {0: (20.0, 0.5, 0.3), 1: (24.0, 0.7, 0.3)})]
+  group_sd = float(np.std([25.0, 28.0], ddof=1))
+  md = tables.markdown(results)
+  assert f"| ours | 26.50 ± {group_sd:.2f} | 0.750 ± 0.071 | 0.200 ± 0.000 |" in md
+  assert f"| a | ours | 31.00 ± {np.std([30, 32], ddof=1):.2f} |" in md
+  rows = {(r["scene"], r["method"]): r for r in csv.DictReader(io.StringIO(tables.csv_text(results)))}
+  assert float(rows[("mean", "ours")]["psnr_sd"]) == pytest.approx(group_sd)
+  assert rows[("b", "ours")]["seeds"] == "0 1"
+  assert rf"26.50{{\scriptsize$\pm${group_sd:.2f}}}" in tables.latex(results)
+  # One seed, or no seeds at all: plain means, no spread.
+  single = [seeded("a", "shiny", {0: (30.0, 0.9, 0.1)})]
+  assert "±" not in tables.markdown(single) and "| ours | 30.00 |" in tables.markdown(single)
+
+
 def test_group_means_and_csv(three_scenes):
   rows = list(csv.DictReader(io.StringIO(tables.csv_text(three_scenes))))
   by_key = {(r["group"], r["scene"], r["method"]): r for r in rows}

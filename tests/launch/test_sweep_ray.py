@@ -1,0 +1,141 @@
+"""launch.sweep through a real local Ray cluster (2 CPUs): a corrupt scene fails alone, and a
+driver killed with kill -9 and rerun loses no job and repeats none.
+
+Each sweep is a driver subprocess (`python -m launch.sweep --backend ray --num_cpus 2`), which
+starts its own local cluster; jobs are the real train -> render -> eval pipeline at the
+tiniest nerfcast config (test_tiny.gin, 16 px toy scenes, 4 steps).
+"""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+from eval.toy_scene import write_toy_scene
+
+if os.environ.get("CI") == "true":
+  import ray  # noqa: F401  (CI installs the ray extra: missing is a failure, not a skip)
+else:
+  pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e 'launch[ray]')")
+
+ROOT = Path(__file__).resolve().parents[2]
+GIN = [str(ROOT / "gin_configs/nerfcast/cpu_small.gin"), str(ROOT / "gin_configs/nerfcast/test_tiny.gin")]
+TINY = ["TrainConfig.max_steps = 4", "TrainConfig.batch_size = 64", "TrainConfig.eval_every = 0",
+        "TrainConfig.checkpoint_every = 2", "TrainConfig.eval_lpips = False", "TrainConfig.num_devices = 1"]
+VARIANT = "no_reflections"  # the cheapest to compile: these tests are about the sweep, not the model
+
+
+@pytest.fixture(scope="module", autouse=True)
+def shared_compilation_cache(tmp_path_factory):
+  """Every sweep of this file compiles the same tiny steps: one JAX cache for all of them."""
+  old = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = str(tmp_path_factory.mktemp("jax_cache"))
+  yield
+  if old is None:
+    os.environ.pop("JAX_COMPILATION_CACHE_DIR")
+  else:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = old
+
+
+def toy(root: Path, seed: int) -> Path:
+  write_toy_scene(root, num_train=4, num_test=2, size=16, seed=seed)
+  return root
+
+
+def sweep_argv(out: Path, scenes, variants=(VARIANT,)) -> list[str]:
+  # Each job asks for both CPUs, so jobs run one at a time and share compilations.
+  return [sys.executable, "-m", "launch.sweep", "--backend", "ray", "--num_cpus", "2", "--cpus_per_job", "2",
+          "--retries", "1",
+          "--scenes", *map(str, scenes), "--variants", *variants, "--out", str(out),
+          "--gin_configs", *GIN, "--gin_bindings", *TINY]
+
+
+def starts(job_folder: Path) -> int:
+  path = job_folder / "attempts.jsonl"
+  return len(path.read_text().splitlines()) if path.exists() else 0
+
+
+def test_a_corrupt_scene_fails_alone_and_is_reported(tmp_path):
+  good_a, good_b = toy(tmp_path / "a_good", 0), toy(tmp_path / "c_good", 1)
+  corrupt = toy(tmp_path / "b_corrupt", 2)
+  (corrupt / "images" / "train_001.png").write_bytes(b"not a png")
+  out = tmp_path / "sweep"
+  proc = subprocess.run(sweep_argv(out, [good_a, corrupt, good_b], (VARIANT, "nearest_view")),
+                        capture_output=True, text=True, timeout=600)
+  log = proc.stdout + proc.stderr
+  assert proc.returncode == 1, log[-3000:]
+  status = json.loads((out / "sweep_status.json").read_text())["jobs"]
+  good = [f"{s}/{v}-s0" for s in ("a_good", "c_good") for v in (VARIANT, "nearest_view")]
+  assert all(status[n]["state"] == "done" for n in good), status
+  for name in (f"b_corrupt/{VARIANT}-s0", "b_corrupt/nearest_view-s0"):
+    assert status[name]["state"] == "failed"
+    assert "train_001.png" in status[name]["error"]
+    assert status[name]["attempts"] == 1  # bad input: not retried
+    assert starts(out / name) == 1
+  assert f"FAILED b_corrupt/{VARIANT}-s0" in proc.stderr and "train_001.png: cannot open image" in proc.stderr
+  assert "2 failed" in proc.stdout and "Traceback" not in log
+  table = (out / "tables" / "table.md").read_text()
+  assert f"| a_good | {VARIANT} |" in table and "| c_good | nearest_view |" in table and "b_corrupt" not in table
+  report = (out / "tables" / "report.html").read_text()
+  assert "Failed jobs" in report and f"b_corrupt/{VARIANT}-s0" in report
+
+
+def _descendants(pid: int) -> list[psutil.Process]:
+  try:
+    return psutil.Process(pid).children(recursive=True)
+  except psutil.NoSuchProcess:
+    return []
+
+
+def test_kill_9_of_the_driver_then_rerun_loses_no_job_and_repeats_none(tmp_path):
+  scenes = [toy(tmp_path / f"s{k}", k) for k in range(3)]
+  out = tmp_path / "sweep"
+  argv = sweep_argv(out, scenes)
+  jobs = [out / f"s{k}" / f"{VARIANT}-s0" for k in range(3)]
+  done = lambda j: (j / ".steps" / "eval.done").exists()  # noqa: E731  (the job's completion marker)
+  driver = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+  orphans = []
+  try:
+    deadline = time.time() + 400
+    while not any(done(j) for j in jobs):
+      assert driver.poll() is None, "the sweep ended before it could be killed"
+      assert time.time() < deadline, "no job finished in time"
+      time.sleep(0.5)
+    orphans = _descendants(driver.pid)  # the cluster it started: ours to clean up afterwards
+    driver.send_signal(signal.SIGKILL)
+    driver.wait()
+  finally:
+    if driver.poll() is None:
+      driver.kill()
+  done_at_kill = [j for j in jobs if done(j)]
+  results_at_kill = {j: (j / "eval" / "results.json").read_bytes() for j in done_at_kill}
+  assert 1 <= len(done_at_kill) < len(jobs), "the kill must land mid-sweep"
+  try:
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=600)
+  finally:
+    for p in orphans:  # a job of the killed driver that outlived it would have been waited for (job lock)
+      if p.is_running():
+        p.kill()
+  assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
+  assert "3 of 3 jobs finished, 0 failed" in proc.stdout
+  # Lost none: every job has its results; the table has every scene.
+  assert all((j / "eval" / "results.json").exists() for j in jobs)
+  table = (out / "tables" / "table.md").read_text()
+  assert all(f"| s{k} | {VARIANT} |" in table for k in range(3))
+  # Repeated none: a job finished before the kill was not started again and its results are
+  # untouched; a job cut off by the kill started at most once more.
+  for j in done_at_kill:
+    assert starts(j) == 1, j
+    assert (j / "eval" / "results.json").read_bytes() == results_at_kill[j]
+  for j in set(jobs) - set(done_at_kill):
+    assert 1 <= starts(j) <= 2, j
+  # A third run starts nothing at all.
+  before = [starts(j) for j in jobs]
+  again = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+  assert again.returncode == 0 and "3 jobs (3 already finished)" in again.stdout
+  assert [starts(j) for j in jobs] == before
