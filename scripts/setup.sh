@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # Idempotent set-up on a fresh machine: a virtual environment in .venv with the
-# pinned third-party packages, every workspace member installed editable, and
-# Debian's LLVM 19 for mitsuba's llvm_ad_rgb variant (best effort: datagen falls
-# back to scalar_rgb with a warning when it is missing).
+# pinned third-party packages (Ray included: launch.sweep's backend, whose tests
+# run in CI), every workspace member installed editable, and, as root, Debian's
+# LLVM 19 for mitsuba's llvm_ad_rgb variant (best effort: datagen falls back to
+# scalar_rgb with a warning when it is missing) and Debian's chromium (the report
+# test opens report.html in it; under CI that test fails without it).
 # Re-running is cheap: a stamp of the dependency files skips the pip work.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -18,7 +20,7 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   echo "setup: installing pinned packages into .venv (first run takes a few minutes)"
   .venv/bin/python -m pip install -q --upgrade pip 2>&1 | grep -v '^WARNING: Location' || true
   pipq() { .venv/bin/python -m pip install -q "$@" 2>&1 | grep -v '^WARNING: Location' || true; }
-  pipq -c requirements/constraints.txt -r requirements/base.txt -r requirements/datagen.txt
+  pipq -c requirements/constraints.txt -r requirements/base.txt -r requirements/datagen.txt -r requirements/ray.txt
   pipq --no-deps -r requirements/lpips.txt
   # "compat" editables put each member's folder on sys.path (a .pth entry). The default
   # finder-based ones lose to the repo root's same-named member folders whenever the
@@ -27,16 +29,23 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   pipq --no-deps --config-settings editable_mode=compat -e eval -e nerfcast -e relight -e datagen -e launch
   # Run from the repo root, as the README's commands are: every member must import as
   # its real package (a __file__), not as a namespace made of the root's folder.
-  .venv/bin/python -c "import jax, flax, optax, orbax.checkpoint, gin, OpenImageIO, mitsuba, eval, nerfcast, relight, datagen, launch
+  .venv/bin/python -c "import jax, flax, optax, orbax.checkpoint, gin, OpenImageIO, mitsuba, ray, eval, nerfcast, relight, datagen, launch
 bad = [m.__name__ for m in (eval, nerfcast, relight, datagen, launch) if getattr(m, '__file__', None) is None]
 assert not bad, f'members import as namespace packages: {bad}'" \
     || { echo "setup: import check failed" >&2; exit 1; }
   echo "$want" > "$stamp"
 fi
+# apt-get install, with one apt-get update when the package lists are stale.
+apt_install() {
+  apt-get install -y -q "$@" >/dev/null 2>&1 || { apt-get update -q >/dev/null 2>&1 && apt-get install -y -q "$@" >/dev/null 2>&1; }
+}
 llvm=/usr/lib/x86_64-linux-gnu/libLLVM-19.so
 if [ ! -e "$llvm" ] && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
   echo "setup: installing libllvm19 for mitsuba's llvm variant"
-  (apt-get install -y -q libllvm19 >/dev/null 2>&1 || { apt-get update -q >/dev/null 2>&1 && apt-get install -y -q libllvm19 >/dev/null 2>&1; }) \
-    || echo "setup: warning: libllvm19 not installed; datagen will use scalar_rgb" >&2
+  apt_install libllvm19 || echo "setup: warning: libllvm19 not installed; datagen will use scalar_rgb" >&2
+fi
+if ! command -v chromium >/dev/null 2>&1 && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+  echo "setup: installing chromium (headless browser for the report test)"
+  apt_install chromium || echo "setup: warning: chromium not installed; the report browser test will skip (fail under CI)" >&2
 fi
 exit 0

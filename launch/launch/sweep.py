@@ -68,6 +68,7 @@ class Job:
   method: str | None = None             # the table's row label
   bindings: tuple[str, ...] = ()        # extra nerfcast gin bindings of this job
   order: int = 0                        # the row's position in the table (not part of the key)
+  slug: str | None = None               # short folder name of the row (default: from the label)
 
   @property
   def label(self) -> str:
@@ -77,7 +78,7 @@ class Job:
 
   @property
   def key(self) -> str:
-    return f"{re.sub(r'[^A-Za-z0-9_.+=-]+', '_', self.label)}-s{self.seed}"
+    return f"{self.slug or re.sub(r'[^A-Za-z0-9_.+=-]+', '_', self.label)}-s{self.seed}"
 
   @property
   def name(self) -> str:

@@ -36,6 +36,7 @@ CHECKPOINT = sweep.REPO / "relight" / "checkpoints" / "tiny"
 
 @dataclasses.dataclass(frozen=True)
 class Row:
+  slug: str                        # the job folders' name
   method: str
   variant: str
   image_set: str | None = None
@@ -45,17 +46,18 @@ class Row:
 
 def rows_of(table: int, group_sizes=(1, 2, 4, 8)) -> list[Row]:
   if table == 1:
-    return [Row("NeRF-Casting + appearance emb. (raw)", "appearance_embedding"),
-            Row("NeRF-Casting, no emb. (raw)", "no_embedding"),
-            Row("ours (relit + shading emb.)", "full", relit=True),
-            Row("oracle (relit_gt + shading emb.)", "full", image_set="relit_gt"),
-            Row("nearest training view", sweep.NEAREST_VIEW)]
+    return [Row("raw-appearance", "NeRF-Casting + appearance emb. (raw)", "appearance_embedding"),
+            Row("raw-none", "NeRF-Casting, no emb. (raw)", "no_embedding"),
+            Row("ours", "ours (relit + shading emb.)", "full", relit=True),
+            Row("oracle", "oracle (relit_gt + shading emb.)", "full", image_set="relit_gt"),
+            Row("nearest", "nearest training view", sweep.NEAREST_VIEW)]
   if table == 3:
-    return [Row(f"ours, N = {n}", "full", relit=True, relight_group=n) for n in group_sizes]
+    return [Row(f"ours-N{n}", f"ours, N = {n}", "full", relit=True, relight_group=n) for n in group_sizes]
   if table == 5:
-    return [Row("no embedding (relit_perturbed)", "no_embedding", image_set="relit_perturbed"),
-            Row("appearance emb. (relit_perturbed)", "appearance_embedding", image_set="relit_perturbed"),
-            Row("shading emb. (relit_perturbed)", "full", image_set="relit_perturbed")]
+    return [Row("perturbed-none", "no embedding (relit_perturbed)", "no_embedding", image_set="relit_perturbed"),
+            Row("perturbed-appearance", "appearance emb. (relit_perturbed)", "appearance_embedding",
+                image_set="relit_perturbed"),
+            Row("perturbed-shading", "shading emb. (relit_perturbed)", "full", image_set="relit_perturbed")]
   raise ValueError(f"--table must be 1, 3 or 5, got {table}")
 
 
@@ -79,7 +81,7 @@ def plan_table(table: int, scenes: list[Path], seeds, checkpoint: Path, relight_
     for order, row in enumerate(rows_of(table, group_sizes)):
       for seed in (seeds[:1] if row.variant == sweep.NEAREST_VIEW else seeds):
         jobs.append(sweep.Job(
-            scene, row.variant, image_set=row.image_set, seed=seed, method=row.method, order=order,
+            scene, row.variant, image_set=row.image_set, seed=seed, method=row.method, order=order, slug=row.slug,
             relight_checkpoint=str(checkpoint) if row.relit else None,
             relight_group_size=None if row.relight_group is None else row.relight_group + 1,
             relight_steps=relight_steps))
