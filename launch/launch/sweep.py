@@ -347,14 +347,21 @@ def run_ray(jobs: list[Job], settings: Settings, retries: int, status: Status, o
     ray.init(address=options.address)
   else:
     ray.init(address="local", num_cpus=options.num_cpus, include_dashboard=False)  # a new cluster, ours
+  total = ray.cluster_resources()
   gpus = options.gpus_per_job
   if gpus is None:
-    gpus = 1.0 if ray.cluster_resources().get("GPU", 0) > 0 else 0.0
+    gpus = 1.0 if total.get("GPU", 0) > 0 else 0.0
+  want = {"CPU": options.cpus_per_job, "memory": options.memory_per_job_gb * 2**30, "GPU": gpus}
+  short = {k: v for k, v in want.items() if v > total.get(k, 0)}
+  if short:  # Ray would wait for such a node forever
+    ray.shutdown()
+    raise InputError("--cpus_per_job/--memory_per_job_gb/--gpus_per_job",
+                     f"a job asks for {short}, more than the cluster has ({total})")
   # Retries are counted here (not by Ray) so that bad input is not retried and every
   # attempt is reported; max_retries=0 also covers a worker that died.
   task = ray.remote(_ray_task).options(num_cpus=options.cpus_per_job, num_gpus=gpus, max_retries=0,
                                        memory=int(options.memory_per_job_gb * 2**30))
-  print(f"ray: {ray.cluster_resources()}; {len(jobs)} jobs, each {options.cpus_per_job} CPU, "
+  print(f"ray: {total}; {len(jobs)} jobs, each {options.cpus_per_job} CPU, "
         f"{options.memory_per_job_gb} GB, {gpus} GPU", flush=True)
   pending = {task.remote(job, settings): (job, 1) for job in jobs}
   try:
@@ -462,8 +469,12 @@ def run_sweep(jobs: list[Job], settings: Settings, args, *, title: str | None = 
   print(f"{len(jobs)} jobs ({len(jobs) - len(todo)} already finished){where}, "
         f"backend {backend}, protocol {settings.protocol}", flush=True)
   if todo and backend == "ray":
-    run_ray(todo, settings, args.retries, status,
-            RayOptions(args.address, args.num_cpus, args.cpus_per_job, args.memory_per_job_gb, args.gpus_per_job))
+    try:
+      run_ray(todo, settings, args.retries, status,
+              RayOptions(args.address, args.num_cpus, args.cpus_per_job, args.memory_per_job_gb, args.gpus_per_job))
+    except InputError as e:
+      print(f"error: {e}", file=sys.stderr)
+      return BAD_INPUT
   elif todo:
     run_local(todo, settings, args.retries, status)
   from launch import sweep_report

@@ -139,3 +139,11 @@ def test_kill_9_of_the_driver_then_rerun_loses_no_job_and_repeats_none(tmp_path)
   again = subprocess.run(argv, capture_output=True, text=True, timeout=300)
   assert again.returncode == 0 and "3 jobs (3 already finished)" in again.stdout
   assert [starts(j) for j in jobs] == before
+
+
+def test_a_request_the_cluster_cannot_meet_is_refused_not_waited_for(tmp_path):
+  argv = sweep_argv(tmp_path / "sweep", [toy(tmp_path / "s", 0)])
+  argv[argv.index("--cpus_per_job") + 1] = "4"  # the cluster has 2
+  proc = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+  assert proc.returncode == 2 and "a job asks for {'CPU': 4.0}" in proc.stderr, proc.stderr[-2000:]
+  assert "Traceback" not in proc.stderr
