@@ -23,7 +23,7 @@ from eval.errors import InputError
 MIME = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".gif": "image/gif"}
 VIDEO_MIME = {".webm": "video/webm", ".mp4": "video/mp4"}
 STYLE = """body{font-family:sans-serif;max-width:1200px;margin:2em auto;color:#222}
-table{border-collapse:collapse;margin:1em 0}video{max-width:100%}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}
+table{border-collapse:collapse;margin:1em 0}video{width:320px;max-width:100%;image-rendering:pixelated}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}
 td:first-child,th:first-child{text-align:left}figure{margin:1.5em 0}img{max-width:100%}
 figcaption{font-size:90%;color:#555}.note{background:#f5f5f5;padding:.5em 1em;white-space:pre-wrap}"""
 

@@ -12,6 +12,7 @@ import csv
 import dataclasses
 import json
 import subprocess
+import textwrap
 from html import escape
 from pathlib import Path
 
@@ -110,15 +111,14 @@ def image_grid(scene_records: list[JobRecord], path: Path) -> Path | None:
       bottom.append((r.label, imageio.read_image(pred / f"{test.names[0]}.png")[..., :3]))
   bottom.append((f"ground truth {test.names[0]}", test.images[0]))
   cols = max(len(top), len(bottom))
-  fig, axes = plt.subplots(2, cols, figsize=(1.9 * cols, 4.2), squeeze=False)
+  fig, axes = plt.subplots(2, cols, figsize=(1.9 * cols, 5.0), squeeze=False, layout="constrained")
   for row, cells in zip(axes, (top, bottom)):
     for ax, cell in zip(row, cells + [None] * (cols - len(cells))):
       ax.axis("off")
       if cell is not None:
-        ax.imshow(np.clip(cell[1], 0, 1))
-        ax.set_title(cell[0], fontsize=7)
+        ax.imshow(np.clip(cell[1], 0, 1), interpolation="nearest")
+        ax.set_title(textwrap.fill(cell[0], 20), fontsize=7)
   fig.suptitle(f"{scene.name} ({scene.material_class}): inputs (top), test view predictions (bottom)", fontsize=9)
-  fig.tight_layout()
   _save(fig, path)
   plt.close(fig)
   return path
