@@ -238,19 +238,17 @@ def write_tables_and_report(out: Path, *, turntable: str | None = None, title: s
   code = eval_cli.main(["--combine", *map(str, scene_files), "--out", str(tables)])
   if code:
     raise InputError(tables, "eval could not combine the sweep's results")
-  figures, videos = [], []
+  figures, videos, missing = [], [], []
   for res in results:
     name = res["scene"]["name"]
-    scene_records = [r for r in records if r.scene_name == name]
-    grid = image_grid([r for r in scene_records if r.results], tables / "grids" / f"{name}.png")
-    figures.append((f"{name}: reference and sample inputs, relit inputs; each method and the ground truth", grid))
-    curves = psnr_curves(scene_records, tables / "curves" / f"{name}.png")
-    if curves:
-      figures.append((f"{name}: test PSNR against training seconds per method", curves))
-    video = _turntable(scene_records, turntable)
-    if video is not None:
-      videos.append((f"{name}: turntable of {video[0].label} (seed {video[0].seed})",
-                     webm(video[1], tables / "videos" / f"{name}.webm")))
+    try:
+      scene_figures, scene_videos = _scene_figures(tables, name, [r for r in records if r.scene_name == name],
+                                                   turntable)
+    except (InputError, OSError) as e:  # e.g. the scene folder moved since: the tables still stand
+      missing.append(f"figures of scene {name} left out: {e}")
+      continue
+    figures += scene_figures
+    videos += scene_videos
   sections = [("Skips that fired", skips_html(records))]
   if failures:
     sections.insert(0, ("Failed jobs", failures))
@@ -258,10 +256,25 @@ def write_tables_and_report(out: Path, *, turntable: str | None = None, title: s
   done = sum(r.results is not None for r in records)
   notes = [f"{done} of {len(records)} started jobs finished; protocol {settings.get('protocol', '?')}; "
            f"nerfcast configs {settings.get('base_configs', '?')} {settings.get('bindings', '')}", *notes,
-           *(annotate(results) if annotate else ())]
+           *(annotate(results) if annotate else ()), *missing]
   report_lib.write_report(tables / "report.html", title or f"sweep {out.name}", results, figures, notes,
                           sections, videos)
   return tables / "table.md"
+
+
+def _scene_figures(tables: Path, name: str, scene_records: list[JobRecord], turntable: str | None):
+  """(figures, videos) of one scene: its image grid, PSNR curves and turntable."""
+  grid = image_grid([r for r in scene_records if r.results], tables / "grids" / f"{name}.png")
+  figures = [(f"{name}: reference and sample inputs, relit inputs; each method and the ground truth", grid)]
+  curves = psnr_curves(scene_records, tables / "curves" / f"{name}.png")
+  if curves:
+    figures.append((f"{name}: test PSNR against training seconds per method", curves))
+  video = _turntable(scene_records, turntable)
+  videos = []
+  if video is not None:
+    videos.append((f"{name}: turntable of {video[0].label} (seed {video[0].seed})",
+                   webm(video[1], tables / "videos" / f"{name}.webm")))
+  return figures, videos
 
 
 def _turntable(scene_records: list[JobRecord], method: str | None):

@@ -138,3 +138,9 @@ def test_combine_merges_seeds_into_one_table_and_report(tmp_path):
   records = sweep_report.collect(out)
   assert [(r.scene_name, r.label, r.seed) for r in records][:3] == [("chair", "ours", 0), ("chair", "ours", 1),
                                                                    ("chair", "base", 0)]
+  # A scene folder moved away since: its figures are left out (and said), the tables stand.
+  import shutil
+  shutil.rmtree(tmp_path / "scenes" / "teapot")
+  assert "| teapot | ours |" in sweep.combine(out).read_text()
+  html = (out / "tables" / "report.html").read_text()
+  assert html.count("<img ") == 2 and "figures of scene teapot left out" in html
