@@ -344,7 +344,10 @@ def _ray_task(job: Job, settings: Settings) -> str:
 def run_ray(jobs: list[Job], settings: Settings, retries: int, status: Status, options: RayOptions) -> None:
   import ray
   if options.address:
-    ray.init(address=options.address)
+    try:
+      ray.init(address=options.address)
+    except (ConnectionError, RuntimeError) as e:
+      raise InputError(f"--address {options.address}", f"cannot join a Ray cluster there ({e})") from None
   else:
     ray.init(address="local", num_cpus=options.num_cpus, include_dashboard=False)  # a new cluster, ours
   total = ray.cluster_resources()

@@ -147,3 +147,59 @@ def test_a_request_the_cluster_cannot_meet_is_refused_not_waited_for(tmp_path):
   proc = subprocess.run(argv, capture_output=True, text=True, timeout=300)
   assert proc.returncode == 2 and "a job asks for {'CPU': 4.0}" in proc.stderr, proc.stderr[-2000:]
   assert "Traceback" not in proc.stderr
+
+
+def _free_port() -> int:
+  import socket
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    return s.getsockname()[1]
+
+
+def _wait_for_port(port: int, head: subprocess.Popen, seconds: float = 180) -> None:
+  import socket
+  deadline = time.time() + seconds
+  while True:
+    assert head.poll() is None, "ray start exited"
+    with socket.socket() as s:
+      if s.connect_ex(("127.0.0.1", port)) == 0:
+        return
+    assert time.time() < deadline, "the Ray head never listened"
+    time.sleep(1)
+
+
+def test_address_joins_an_existing_cluster(tmp_path):
+  # A cluster started apart from the sweep (`ray start --head --block`, ours to stop by pid);
+  # the sweep joins it with --address, runs its job there and leaves the cluster running.
+  # (Without Ray's token authentication: `ray start` and a client of this box disagree on
+  # the token; a private test cluster on localhost does not need it.)
+  port = _free_port()
+  env = {**os.environ, "RAY_AUTH_MODE": "disabled"}
+  ray_cli = Path(sys.executable).with_name("ray")
+  head = subprocess.Popen([str(ray_cli), "start", "--head", "--block", f"--port={port}", "--num-cpus=2",
+                           "--include-dashboard=false", "--disable-usage-stats"],
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+  try:
+    scene = toy(tmp_path / "s", 0)
+    argv = [sys.executable, "-m", "launch.sweep", "--backend", "ray", "--address", f"127.0.0.1:{port}",
+            "--scenes", str(scene), "--variants", "nearest_view", "--out", str(tmp_path / "sweep")]
+    _wait_for_port(port, head)
+    for _ in range(4):  # the GCS listens before the head node has registered: a join may come too early
+      proc = subprocess.run(argv, capture_output=True, text=True, timeout=300, env=env)
+      if "cannot join a Ray cluster there" not in proc.stderr:
+        break
+      time.sleep(10)
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
+    assert "1 of 1 jobs finished, 0 failed" in proc.stdout and "Started a local Ray instance" not in proc.stderr
+    assert head.poll() is None  # the sweep did not stop a cluster it did not start
+    assert (tmp_path / "sweep" / "s" / "nearest_view-s0" / "eval" / "results.json").exists()
+  finally:
+    children = _descendants(head.pid)
+    head.terminate()
+    try:
+      head.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+      head.kill()
+    for p in children:
+      if p.is_running():
+        p.kill()
