@@ -16,6 +16,8 @@ class InputError(ValueError):
     self.problem = problem
     super().__init__(f"{self.path}: {problem}")
 
+  def __reduce__(self):  # pickles (across processes, e.g. from a Ray worker) with its two fields
+    return type(self), (self.path, self.problem)
 
 def from_os_error(err: OSError) -> InputError | None:
   """An OSError that names a file (unwritable --out, a file where a folder must be)
