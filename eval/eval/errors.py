@@ -19,6 +19,7 @@ class InputError(ValueError):
   def __reduce__(self):  # pickles (across processes, e.g. from a Ray worker) with its two fields
     return type(self), (self.path, self.problem)
 
+
 def from_os_error(err: OSError) -> InputError | None:
   """An OSError that names a file (unwritable --out, a file where a folder must be)
   as an InputError; None for one that names no file (a real bug, keep its traceback)."""
