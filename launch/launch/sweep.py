@@ -63,7 +63,7 @@ class Job:
   image_set: str | None = None          # fit this extra_images set instead of the frames' images
   relight_checkpoint: str | None = None  # relight the training views with this model first
   relight_group_size: int | None = None
-  relight_steps: int = 20
+  relight_steps: int | None = None  # None: the checkpoint's validated sampler steps
   seed: int = 0
   method: str | None = None             # the table's row label
   bindings: tuple[str, ...] = ()        # extra nerfcast gin bindings of this job
@@ -258,7 +258,9 @@ def _predict(job: Job, settings: Settings, folder: Path) -> Path:
 def _relit_scene(job: Job, folder: Path) -> Path:
   relit = folder / "relit"
   cmd = python_module("relight.cli", "relight", "--checkpoint", job.relight_checkpoint, "--scene", job.scene,
-                      "--out", relit, "--seed", job.seed, "--steps", job.relight_steps, "--no-progress")
+                      "--out", relit, "--seed", job.seed, "--no-progress")
+  if job.relight_steps:
+    cmd += ["--steps", job.relight_steps]
   if job.relight_group_size:
     cmd += ["--group-size", job.relight_group_size]
   run_step(folder, "relight", cmd, outputs=[relit / "scene.json"])

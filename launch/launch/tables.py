@@ -1,7 +1,7 @@
 """The paper's Tables 1, 3 and 5 as sweeps: every cell a launch.sweep job, resumable.
 
   python -m launch.tables --table 1|3|5 --scenes scenes/* --seeds 0 1 --out tables/t1 \\
-      [--checkpoint relight/checkpoints/tiny] [--relight_steps 20] [--group_sizes 1 2 4 8] \\
+      [--checkpoint relight/checkpoints/cpu64] [--relight_steps STEPS] [--group_sizes 1 2 4 8] \\
       [--gin_configs gin_configs/nerfcast/cpu_small.gin] [--gin_bindings ...] \\
       [--protocol full|illuminerf|robust] [--backend ray|local] [--address ...] [--num_cpus N]
 
@@ -31,7 +31,7 @@ from eval.atomic import atomic_write_text
 from eval.errors import InputError
 from launch import sweep
 
-CHECKPOINT = sweep.REPO / "relight" / "checkpoints" / "tiny"
+CHECKPOINT = sweep.REPO / "relight" / "checkpoints" / "cpu64"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,7 +133,8 @@ def main(argv=None) -> int:
   p.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
   p.add_argument("--out", type=Path, required=True)
   p.add_argument("--checkpoint", type=Path, default=CHECKPOINT, help="relighting model (Tables 1, 3)")
-  p.add_argument("--relight_steps", type=int, default=20, help="relight sampler steps")
+  p.add_argument("--relight_steps", type=int, default=None,
+                 help="relight sampler steps (default: the checkpoint's validated setting)")
   p.add_argument("--group_sizes", nargs="+", type=int, default=[1, 2, 4, 8], help="Table 3's N")
   p.add_argument("--gin_configs", nargs="*", default=list(sweep.DEFAULT_BASE_CONFIGS))
   p.add_argument("--gin_bindings", nargs="*", default=[])

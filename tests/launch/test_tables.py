@@ -64,7 +64,7 @@ def test_tiny_table_1_end_to_end(tmp_path):
     pytest.importorskip("mitsuba", reason="datagen's renderer (mitsuba) is not installed")
   import datagen
   scene = tmp_path / "shiny"
-  datagen.builtin_scene("shiny_demo", scene, size=32, num_train=4, num_test=2, spp=4,
+  datagen.builtin_scene("shiny_demo", scene, size=64, num_train=4, num_test=2, spp=4,  # the model serves 64 px
                         extra_sets=("relit_gt", "relit_perturbed"))
   out = tmp_path / "t1"
   argv = [sys.executable, "-m", "launch.tables", "--table", "1", "--scenes", str(scene), "--seeds", "0", "1",
