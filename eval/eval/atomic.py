@@ -107,6 +107,7 @@ def atomic_dir(path, marker: str, marker_data: dict | None = None, *, overwrite:
   check_output_dir(path, marker, overwrite)
   path.parent.mkdir(parents=True, exist_ok=True)
   tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+  os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it owner-only; outputs get the umask mode
   try:
     yield tmp
     atomic_write_text(tmp / marker, json.dumps(marker_data or {}, indent=1, sort_keys=True))
