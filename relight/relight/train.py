@@ -624,8 +624,11 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
         if bar is not None:
           bar.update(1)
           bar.set_postfix(**postfix)
+        # "frames": the last denoiser stage's N (the CLI's default group size), also after
+        # the decoder stage, whose batches are single views.
+        frames = stage.frames if 0 < k != decoder_k else record.get("frames", stage.frames)
         record = {"stage": k, "latent_scale": latent_scale, "data": iterator.state(),
-                  "frames": stage.frames, "unet_config": _config_dict(unet_config),
+                  "frames": frames, "unet_config": _config_dict(unet_config),
                   "vae_config": _config_dict(vae_config), "image_size": image_size,
                   "color_transfer_inputs": bool(color_transfer_inputs),
                   "residual_latents": bool(residual_latents)}
