@@ -38,6 +38,7 @@ from eval.atomic import atomic_dir, atomic_write_text, check_output_dir, check_o
 from eval.errors import InputError, int_at_least, run_cli
 from eval.scene import load_scene, load_split, save_scene
 from relight import conditioning
+from relight import schedule as schedule_lib
 from relight import data as data_lib
 from relight import train as train_lib
 
@@ -232,7 +233,7 @@ def _relight_group(model: LoadedModel, inputs, c2w, intrinsics, *, steps, guidan
   """inputs [N, S, S, 3] in [-1, 1] (view 0 the reference) -> relit [N, S, S, 3] in [-1, 1]."""
   relit = conditioning.relit_images(model.unet, model.vae, model.latent_scale, inputs[None], c2w[None],
                                     intrinsics[None], steps=steps, guidance=guidance, sampler=sampler,
-                                    rng=rng, schedule=train_lib.model_lib().NoiseSchedule(),
+                                    rng=rng, schedule=schedule_lib.NoiseSchedule(),
                                     residual=bool(model.record.get("residual_latents")))
   return np.asarray(relit[0])
 
