@@ -14,7 +14,8 @@ demo: setup
 
 # The whole suite on 2 cores (CI runs exactly this through .ci/run).
 test: setup
-	$(PY) -m pytest -n 2 --dist loadgroup -q tests
+	$(PY) -m pytest -n 2 --dist loadgroup -q -m "not serial" tests
+	$(PY) -m pytest -q -m serial tests
 
 test-fast: setup
 	$(PY) -m pytest -n 2 --dist loadgroup -q -m "not slow" tests

@@ -505,9 +505,6 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
   """
   lib = model_lib()
   out = Path(out)
-  paths = dataset if isinstance(dataset, (list, tuple)) else [dataset]
-  scene_paths = [p for d in paths for p in data_lib.dataset_scene_paths(d)]  # before writing anything
-  out.mkdir(parents=True, exist_ok=True)
   unet_config = unet_config or lib.UNetConfig()
   vae_config = vae_config or lib.VAEConfig()
   vae_stage = as_stage(dict({"frames": 1, "steps": 0, "lr": 1e-4}, **(vae_stage or {})))
@@ -526,6 +523,9 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
     from eval import lpips as lpips_lib
     lpips_params = jax.tree.map(jnp.asarray, lpips_lib.load_params(vae_lpips_net))
 
+  paths = dataset if isinstance(dataset, (list, tuple)) else [dataset]
+  scene_paths = [p for d in paths for p in data_lib.dataset_scene_paths(d)]  # before writing anything
+  out.mkdir(parents=True, exist_ok=True)
   mesh = mesh_lib.make_mesh(num_devices, fsdp)
   if batch_size % mesh_lib.batch_parallelism(mesh):
     raise ValueError(f"batch_size {batch_size} must be divisible by the mesh's batch parallelism "

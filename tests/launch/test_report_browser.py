@@ -13,6 +13,10 @@ import pytest
 from eval import imageio, toy_scene
 from launch import baselines, sweep
 
+# A local Ray cluster / headless Chromium starts within its timeouts only on a machine that is
+# not also running the rest of the suite: `make test` runs these after the parallel part.
+pytestmark = pytest.mark.serial
+
 from report_browser import WIDTH, painted, probe, screenshot
 
 TURN_SIZE = (48, 64)  # H, W of the turntable frames

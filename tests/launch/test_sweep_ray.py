@@ -18,6 +18,10 @@ import pytest
 
 from eval.toy_scene import write_toy_scene
 
+# A local Ray cluster / headless Chromium starts within its timeouts only on a machine that is
+# not also running the rest of the suite: `make test` runs these after the parallel part.
+pytestmark = pytest.mark.serial
+
 if os.environ.get("CI") == "true":
   import ray  # noqa: F401  (CI installs the ray extra: missing is a failure, not a skip)
 else:

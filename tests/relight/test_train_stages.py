@@ -15,8 +15,17 @@ UNET = UNetConfig(channels=(16, 16), attention_levels=(False, True), head_dim=16
 VAE = VAEConfig(channels=(8, 8), norm_groups=8, mid_attention=False)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def real_model():
+  """The real model in the trainer, whatever an earlier test module of this worker installed."""
+  previous = train._MODEL_LIB
+  train.set_model_lib(None)
+  yield
+  train.set_model_lib(previous)
+
+
 @pytest.fixture(scope="module")
-def setup():
+def setup(real_model):
   unet, vae = train.build_models(UNET, VAE, seed=0)
   ug, up, ur = train.split_params(unet)
   vg, vp, vr = train.split_params(vae)
