@@ -62,13 +62,10 @@ def load_heldout(dataset: Path, image_size: int) -> list[dict]:
   return scenes
 
 
-def to_unit(x):
-  return np.clip((np.asarray(x, np.float64) + 1.0) / 2.0, 0.0, 1.0)
-
-
 def score(preds: list[np.ndarray], scenes: list[dict]) -> dict:
   """Mean metrics over every non-reference view of every scene; preds [V, S, S, 3] in [-1, 1]."""
   from eval import metrics
+  from relight.heldout import to_unit
   rows = {"psnr": [], "ssim": [], "lpips": [], "class": []}
   for pred, s in zip(preds, scenes):
     keep = np.arange(len(pred)) != s["ref"]
@@ -120,6 +117,7 @@ def main(argv=None) -> int:
   a = p.parse_args(argv)
   from relight import cli as relight_cli
   from relight import baselines
+  from relight.heldout import to_unit
   model = relight_cli.load_model(a.checkpoint)
   default_steps, default_guidance = relight_cli.inference_defaults(model)
   steps_list = a.steps or [default_steps]
