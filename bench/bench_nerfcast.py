@@ -1,18 +1,24 @@
-"""nerfcast bench: train/render rays per second, and test PSNR against training seconds.
+"""nerfcast bench: time to quality, throughput, compile time, and where a step's time goes.
 
-  python bench/bench_nerfcast.py [--quick] [--budgets 60,120,300] [--size 64]
-      [--variants full,no_reflections,appearance_embedding] [--scenes shiny,standard]
-      [--image_set relit_gt] [--out runs/bench_nerfcast]
+  python bench/bench_nerfcast.py [--quick] [--budgets 30,60,120,180] [--size 64] [--views 64]
+      [--variants full,no_reflections] [--scenes diffuse,shiny] [--profile] [--out runs/bench_nerfcast]
 
-Part 1 (throughput, 1 device, the cpu_small model at fixed samples per ray):
-rays/s of one jitted train step and of chunked rendering, for each variant,
-with the ratio to the no_reflections baseline measured in the same process.
-Part 2 (error against run time): each variant trained on the small shiny scene
-(datagen "shiny_demo") and the small standard scene (eval's toy sphere, marked
-"standard", so the skips drop cone casting there); at each budget of training
-seconds (compilation included, evaluation excluded) all test views are scored
-through eval (PSNR, SSIM, LPIPS-alex). Prints a table and writes it as CSV.
-Run real figures under `flock /tmp/bench.lock`; timings on a shared machine are noisy.
+Scenes (rendered once by datagen, 256 samples per pixel): "diffuse" is the
+built-in `diffuse_demo` (matte, one light), fitted on its own images; "shiny"
+is the built-in `shiny_demo` (glossy blob and gold torus), fitted on its
+`relit_gt` images (every view under the reference lighting); "standard" is
+eval's analytic toy sphere. `--views` training views each (issue 11: 16-64).
+Part 1 (throughput, 1 device, the cpu_small model): train and render rays/s per
+variant, the ratio to no_reflections measured in the same process, and render
+cost per ray against the train step's.
+Part 2 (error against run time): each variant trained on each scene; at each
+budget of training seconds (compilation included, evaluation excluded) all test
+views are scored (PSNR, SSIM, LPIPS-alex). Prints the table beside the targets
+and the camp_zipnerf figures quoted from a measured run, and writes CSV.
+Part 3 (`--profile`): the step's milliseconds as cpu_small's speed-ups are
+undone one at a time (a profile by stage, by ablation), with the ratio to the
+shipped config.
+Run real figures on an otherwise idle machine; timings on a shared one are noisy.
 """
 from __future__ import annotations
 
@@ -40,22 +46,37 @@ def _parse_variant(variant: str, extra_bindings=()):
                       ["TrainConfig.num_devices = 1", *extra_bindings])
 
 
-def make_scenes(out: Path, size: int, names) -> dict:
+BUILTIN_OF = {"diffuse": "diffuse_demo", "shiny": "shiny_demo"}
+IMAGE_SET_OF = {"diffuse": None, "shiny": "relit_gt", "standard": None}
+# Issue 11's targets: test PSNR within 3 minutes of training on 2 cores.
+TARGET_PSNR = {"diffuse": 30.0, "shiny": 28.0}
+# camp_zipnerf scaled to cpu_small's sizes, same scoring, measured side by side with nerfcast on
+# a 64 px gold rough-metal knot (32 training views, one HDR map) on this machine (issue 11).
+CAMP_QUOTED = "camp_zipnerf at cpu_small sizes, gold knot 64 px: 11.67 / 15.29 / 15.61 dB at 60 / 120 / 300 s (compile 58 s)"
+
+
+def make_scenes(out: Path, size: int, names, views: int) -> dict:
   from eval.toy_scene import write_toy_scene
   scenes = {}
   for name in names:
-    path = out / "scenes" / f"{name}_{size}"
+    path = out / "scenes" / f"{name}_{size}_{views}v"
     if not (path / "scene.json").exists():
-      if name == "shiny":
+      if name in BUILTIN_OF:
         os.environ.setdefault("DRJIT_LIBLLVM_PATH", "/usr/lib/x86_64-linux-gnu/libLLVM-19.so")
         import datagen
-        datagen.builtin_scene("shiny_demo", path, size=size)
+        datagen.builtin_scene(BUILTIN_OF[name], path, size=size, num_train=views)
       elif name == "standard":
-        write_toy_scene(path, num_train=16, num_test=8, size=size)
+        write_toy_scene(path, num_train=views, num_test=8, size=size)
       else:
-        raise SystemExit(f"unknown scene {name!r} (shiny, standard)")
+        raise SystemExit(f"unknown scene {name!r} ({', '.join([*BUILTIN_OF, 'standard'])})")
     scenes[name] = path
   return scenes
+
+
+def _BOX_ONLY_SKIPS():
+  """Throughput and profile runs keep each variant's cones and embeddings; masks still bound the box."""
+  from nerfcast import skips as skips_lib
+  return skips_lib.SkipConfig(skip_cone_casting_if_diffuse=False, no_embeddings_if_lit_alike=False)
 
 
 def throughput(scene: Path, variants, batch: int, steps: int, extra) -> list[dict]:
@@ -66,7 +87,7 @@ def throughput(scene: Path, variants, batch: int, steps: int, extra) -> list[dic
   for variant in variants:
     _parse_variant(variant, [f"TrainConfig.batch_size = {batch}", *extra])
     trainer = train_lib.Trainer(scene, train_config=train_lib.TrainConfig(),
-                                skip_config=train_lib.skips_lib.SkipConfig(enabled=False))
+                                skip_config=_BOX_ONLY_SKIPS())
     jax.block_until_ready(trainer.train_step()["loss"])  # compile
     t0 = time.perf_counter()
     for _ in range(steps):
@@ -82,15 +103,56 @@ def throughput(scene: Path, variants, batch: int, steps: int, extra) -> list[dic
     samples = getattr(trainer.model_config, "num_samples", "?")
     rows.append({"variant": variant, "samples": samples, "train_rays_s": train_rays, "render_rays_s": render_rays})
   base = next((r for r in rows if r["variant"] == "no_reflections"), rows[0])
-  print(f"\n== throughput (1 device, batch {batch}, samples per ray {rows[0]['samples']})")
-  print(f"{'variant':22s} {'train rays/s':>13s} {'ratio':>6s} {'render rays/s':>14s} {'ratio':>6s}")
+  print(f"\n== throughput (1 device, batch {batch}, samples per ray {rows[0]['samples']}; "
+        f"targets: full step <= 1.3x no_reflections, render per ray <= 2x the train step's)")
+  print(f"{'variant':22s} {'train rays/s':>13s} {'step cost':>10s} {'render rays/s':>14s} {'ratio':>6s} "
+        f"{'render/train cost per ray':>26s}")
   for r in rows:
-    print(f"{r['variant']:22s} {r['train_rays_s']:13.0f} {r['train_rays_s'] / base['train_rays_s']:6.2f} "
-          f"{r['render_rays_s']:14.0f} {r['render_rays_s'] / base['render_rays_s']:6.2f}")
+    print(f"{r['variant']:22s} {r['train_rays_s']:13.0f} {base['train_rays_s'] / r['train_rays_s']:9.2f}x "
+          f"{r['render_rays_s']:14.0f} {r['render_rays_s'] / base['render_rays_s']:6.2f} "
+          f"{r['train_rays_s'] / r['render_rays_s']:25.2f}x")
+  return rows
+
+
+# Part 3: each entry undoes one of cpu_small.gin's speed-ups on top of the previous one.
+PROFILE_STEPS = (
+    ("cpu_small (shipped)", []),
+    ("+ normal tie trains density (2nd derivative)", ["NerfCastConfig.density_normal_grad = True"]),
+    ("+ 2 proposal levels (32, 32, 16)", ["NerfCastConfig.num_samples = (32, 32, 16)"]),
+    ("+ 3 multisamples", ["NerfCastConfig.num_multisamples = 3"]),
+    ("+ no visual hull (whole box per ray)", ["DataConfig.hull_resolution = 0"]),
+)
+
+
+def profile(scene: Path, variant: str, batch: int, steps: int, extra, image_set) -> list[dict]:
+  import jax
+  from nerfcast import data as data_lib
+  from nerfcast import train as train_lib
+  rows, bindings = [], [f"TrainConfig.batch_size = {batch}", *extra]
+  for label, more in PROFILE_STEPS:
+    bindings = bindings + more
+    _parse_variant(variant, bindings)
+    trainer = train_lib.Trainer(scene, train_config=train_lib.TrainConfig(),
+                                data_config=data_lib.DataConfig(image_set=image_set),
+                                skip_config=_BOX_ONLY_SKIPS())
+    jax.block_until_ready(trainer.train_step()["loss"])
+    jax.block_until_ready(trainer.train_step()["loss"])
+    times = []
+    for _ in range(steps):
+      t0 = time.perf_counter()
+      jax.block_until_ready(trainer.train_step()["loss"])
+      times.append(time.perf_counter() - t0)
+    rows.append({"config": label, "ms_step": 1e3 * float(np.median(times))})
+  base = rows[0]["ms_step"]
+  print(f"\n== where a step's time goes ({variant}, batch {batch}, median of {steps} steps): "
+        f"cpu_small's speed-ups undone one at a time")
+  for r in rows:
+    print(f"{r['config']:48s} {r['ms_step']:8.1f} ms  {r['ms_step'] / base:5.2f}x")
   return rows
 
 
 def psnr_vs_time(scenes: dict, variants, budgets, image_set, extra) -> list[dict]:
+  """image_set: None for each scene's own (IMAGE_SET_OF), else that set for every scene."""
   import jax
   from nerfcast import data as data_lib
   from nerfcast import train as train_lib
@@ -99,8 +161,9 @@ def psnr_vs_time(scenes: dict, variants, budgets, image_set, extra) -> list[dict
     for variant in variants:
       _parse_variant(variant, extra)
       config = train_lib.TrainConfig()
+      scene_set = image_set if image_set is not None else IMAGE_SET_OF.get(scene_name)
       trainer = train_lib.Trainer(scene, train_config=config,
-                                  data_config=data_lib.DataConfig(image_set=image_set),
+                                  data_config=data_lib.DataConfig(image_set=scene_set),
                                   skip_config=train_lib.skips_lib.SkipConfig())
       pending = list(budgets)
       train_seconds = first_step = 0.0
@@ -129,18 +192,48 @@ def psnr_vs_time(scenes: dict, variants, budgets, image_set, extra) -> list[dict
           row.update(train_rays_s=round(steady), render_rays_s=round(render), compile_s=round(first_step, 1))
       print(f"{scene_name:9s} {variant:22s} train {steady:8.0f} rays/s (batch {config.batch_size}), render "
             f"{render:8.0f} rays/s, first step (compile) {first_step:.0f} s", flush=True)
+  summarize(rows, budgets)
   return rows
+
+
+def summarize(rows, budgets) -> None:
+  """One table: PSNR per budget per (scene, variant), the target, and full's gain over no_reflections."""
+  cache = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+  print(f"\n== time to quality: test PSNR (dB) at training seconds (compile + first step counted; "
+        f"persistent compilation cache: {cache or 'off'})")
+  head = " ".join(f"{b:>7.0f}s" for b in budgets)
+  print(f"{'scene':9s} {'variant':22s} {head}  {'compile':>7s}  target")
+  by = {}
+  for r in rows:
+    by.setdefault((r["scene"], r["variant"]), {})[r["budget_s"]] = r
+  for (scene, variant), cells in by.items():
+    vals = " ".join(f"{cells[b]['psnr']:8.2f}" if b in cells else f"{'-':>8s}" for b in budgets)
+    target = TARGET_PSNR.get(scene)
+    best = max((cells[b]["psnr"] for b in budgets if b in cells and b <= 180), default=float("nan"))
+    verdict = "" if target is None else f">= {target:.0f} in 180 s: {'met' if best >= target else 'NOT met'} ({best:.2f})"
+    compile_s = next(iter(cells.values())).get("compile_s", float("nan"))
+    print(f"{scene:9s} {variant:22s} {vals}  {compile_s:6.1f}s  {verdict}")
+  for scene in {s for s, _ in by}:
+    full, base = by.get((scene, "full")), by.get((scene, "no_reflections"))
+    if full and base:
+      gains = " ".join(f"{full[b]['psnr'] - base[b]['psnr']:+8.2f}" if b in full and b in base else f"{'-':>8s}"
+                       for b in budgets)
+      print(f"{scene:9s} {'full - no_reflections':22s} {gains}  (target on shiny: >= +1 dB from 60 s)")
+  print(f"quoted baseline: {CAMP_QUOTED}")
 
 
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--quick", action="store_true",
                       help="short check: tiny model, 16x16 standard scene, full vs no_reflections, 1 s and 2 s budgets")
-  parser.add_argument("--budgets", default="60,120,300", help="training-second marks, comma-separated")
+  parser.add_argument("--budgets", default="30,60,120,180", help="training-second marks, comma-separated")
   parser.add_argument("--size", type=int, default=64)
-  parser.add_argument("--variants", default="full,no_reflections,appearance_embedding")
-  parser.add_argument("--scenes", default="shiny,standard")
-  parser.add_argument("--image_set", default=None, help="train on this extra_images set (default: raw images)")
+  parser.add_argument("--views", type=int, default=64, help="training views per scene")
+  parser.add_argument("--variants", default="full,no_reflections")
+  parser.add_argument("--scenes", default="diffuse,shiny")
+  parser.add_argument("--image_set", default=None,
+                      help="train every scene on this extra_images set (default: raw images, relit_gt for shiny)")
+  parser.add_argument("--profile", action="store_true", help="part 3: the step's time by stage (ablation)")
   parser.add_argument("--batch", type=int, default=1024, help="rays per train step in the throughput part")
   parser.add_argument("--steps", type=int, default=10, help="timed train steps in the throughput part")
   parser.add_argument("--skip_throughput", action="store_true")
@@ -153,6 +246,7 @@ def main(argv=None) -> int:
   extra = list(args.gin_bindings)
   if args.quick:  # checks the script end to end: tiny model, the standard scene, two variants
     budgets, size, batch, steps = [1.0, 2.0], 16, 256, 3
+    args.views = 8
     extra += ["TrainConfig.batch_size = 256"]
     EXTRA_GIN_FILES.append(str(ROOT / "gin_configs/nerfcast/test_tiny.gin"))
     args.scenes, args.variants = "standard", "full,no_reflections"
@@ -166,12 +260,15 @@ def main(argv=None) -> int:
   logging.basicConfig(level=logging.WARNING)
   import jax
   print(f"devices: {jax.devices()} cpu cores: {os.cpu_count()} (machine may be shared: timings noisy)")
-  scenes = make_scenes(out, size, args.scenes.split(","))
+  scenes = make_scenes(out, size, args.scenes.split(","), args.views)
+  first = next(iter(scenes))
   if not args.skip_throughput:
-    throughput(next(iter(scenes.values())), variants, batch, steps, extra)
+    throughput(scenes[first], variants, batch, steps, extra)
+  if args.profile:
+    profile(scenes[first], variants[0], batch, max(steps, 5), extra, args.image_set or IMAGE_SET_OF.get(first))
   if args.throughput_only:
     return 0
-  print(f"\n== test PSNR against training seconds ({size}x{size}, image set {args.image_set or 'raw'})")
+  print(f"\n== test PSNR against training seconds ({size}x{size}, {args.views} training views)")
   rows = psnr_vs_time(scenes, variants, budgets, args.image_set, extra)
   with open(out / "psnr_vs_time.csv", "w", newline="") as f:
     writer = csv.DictWriter(f, fieldnames=list(rows[0].keys()))

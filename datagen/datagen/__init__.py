@@ -2,7 +2,7 @@
 
 Public API (mitsuba is imported only when something renders):
   render_scene(config_or_gin_file, out_dir, seed=0) -> eval.scene.Scene
-  builtin_scene(name="shiny_demo" | "mirror_sphere", out_dir, size=64, ...) -> eval.scene.Scene
+  builtin_scene(name="shiny_demo" | "diffuse_demo" | "mirror_sphere", out_dir, size=64, ...) -> eval.scene.Scene
   render_dataset(dataset_config, out_dir, shard=0, num_shards=1) -> manifest dict
 """
 from __future__ import annotations

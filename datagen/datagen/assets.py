@@ -384,20 +384,30 @@ def sphere_asset(material: mat.Material, radius: float = 1.0, name: str = "spher
 
 def shiny_demo_asset() -> Asset:
   """A glossy red bumpy blob with a smooth gold torus around it (fixed, no seed)."""
+  return _demo_asset("shiny_demo", mat.Material("plastic", (0.6, 0.08, 0.05), roughness=0.05),
+                     mat.Material("conductor", (1, 1, 1), roughness=0.02, conductor="Au"))
+
+
+def diffuse_demo_asset() -> Asset:
+  """The shiny demo's shapes in matte paint: a red blob and a yellow torus (fixed, no seed)."""
+  return _demo_asset("diffuse_demo", mat.Material("diffuse", (0.6, 0.08, 0.05)),
+                     mat.Material("diffuse", (0.75, 0.55, 0.1)))
+
+
+def _demo_asset(name: str, blob_material: mat.Material, torus_material: mat.Material) -> Asset:
   rng = np.random.default_rng(20250101)
   blob_v, blob_f, _ = _shape_mesh("bumpy", rng)
   torus_v, torus_f, _ = _shape_mesh("torus", rng)
   tilt = np.radians(25.0)
   rot = np.array([[1, 0, 0], [0, np.cos(tilt), -np.sin(tilt)], [0, np.sin(tilt), np.cos(tilt)]])
   parts = [
-      Part(mat.Material("plastic", (0.6, 0.08, 0.05), roughness=0.05), vertices=blob_v * 0.62, faces=blob_f),
-      Part(mat.Material("conductor", (1, 1, 1), roughness=0.02, conductor="Au"),
-           vertices=torus_v @ rot.T * 1.05, faces=torus_f),
+      Part(blob_material, vertices=blob_v * 0.62, faces=blob_f),
+      Part(torus_material, vertices=torus_v @ rot.T * 1.05, faces=torus_f),
   ]
-  return normalise(Asset("shiny_demo", parts, source="builtin:shiny_demo"))
+  return normalise(Asset(name, parts, source=f"builtin:{name}"))
 
 
-BUILTIN_ASSETS = {"shiny_demo": shiny_demo_asset}
+BUILTIN_ASSETS = {"shiny_demo": shiny_demo_asset, "diffuse_demo": diffuse_demo_asset}
 
 
 def builtin_asset(name: str) -> Asset:

@@ -1,4 +1,4 @@
-"""Named built-in scenes: the README demo and the mirror sphere nerfcast fits.
+"""Named built-in scenes: the README demo, its matte twin and the mirror sphere nerfcast fits.
 
 Their objects live with the other assets (datagen.assets.builtin_asset, the
 "builtin:<name>" spec); this module only holds the scene configs."""
@@ -8,14 +8,21 @@ import dataclasses
 
 from datagen.config import SceneConfig
 
-BUILTINS = ("shiny_demo", "mirror_sphere")
+BUILTINS = ("shiny_demo", "diffuse_demo", "mirror_sphere")
 
 
 def builtin_config(name: str, size: int = 64, **overrides) -> SceneConfig:
   if name == "shiny_demo":
+    # 256 samples per pixel: at 16 the Monte Carlo noise alone held a perfect reconstruction's test
+    # PSNR near 26 dB (64 px renders cost ~10 s either way).
     cfg = SceneConfig(name="shiny_demo", asset="builtin:shiny_demo", num_train=16, num_test=8, resolution=size,
-                      spp=16, lights=("studio", "overcast", "low_key", "sunsky"), reference_light="studio",
+                      spp=256, lights=("studio", "overcast", "low_key", "sunsky"), reference_light="studio",
                       extra_sets=("relit_gt",))
+  elif name == "diffuse_demo":
+    # The demo's shapes in matte paint under one light: the diffuse reference of nerfcast's bench.
+    cfg = SceneConfig(name="diffuse_demo", asset="builtin:diffuse_demo", num_train=16, num_test=8,
+                      resolution=size, spp=256, lights=("studio",), single_light=True, augment=False,
+                      extra_sets=())
   elif name == "mirror_sphere":
     cfg = SceneConfig(name="mirror_sphere", asset="mirror_sphere", num_train=16, num_test=8, resolution=size,
                       spp=16, lights=("studio",), single_light=True, augment=False, extra_sets=(), max_depth=4)

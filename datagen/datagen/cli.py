@@ -12,6 +12,7 @@ import json
 import logging
 import sys
 
+from datagen import builtins
 from eval.errors import int_at_least, run_cli
 
 OVERWRITE_HELP = "replace an existing --out that is not a finished datagen scene (it is deleted)"
@@ -33,7 +34,7 @@ def main(argv=None) -> int:
   p.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
   p.add_argument("--seed", type=int, default=0)
   p = sub.add_parser("builtin", help="render a named built-in scene")
-  p.add_argument("name", choices=["shiny_demo", "mirror_sphere"])
+  p.add_argument("name", choices=list(builtins.BUILTINS))
   p.add_argument("--out", required=True, help="scene folder to write (a finished one is replaced whole)")
   p.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
   p.add_argument("--size", type=int_at_least(1), default=64, help="image width and height in pixels")

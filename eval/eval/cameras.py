@@ -166,3 +166,20 @@ def pixel_rays(intrinsics, camera_to_world, height: int, width: int) -> dict:
       "directions": directions.astype(np.float32),
       "radii": (spacing * 2.0 / np.sqrt(12.0)).astype(np.float32),
   }
+
+
+def project_points(intrinsics, camera_to_world, points) -> tuple[np.ndarray, np.ndarray]:
+  """Pixel coordinates and depth of world points: the inverse of `pixel_rays`.
+
+  intrinsics [3, 3], camera_to_world [4, 4] (OpenGL: the camera looks down -z),
+  points [P, 3] -> xy [P, 2] (x right, y down, pixel (i, j)'s centre at
+  (i + 0.5, j + 0.5)), depth [P] along the optical axis (> 0 in front).
+  """
+  c2w = np.asarray(camera_to_world, np.float64)
+  cam = (np.asarray(points, np.float64) - c2w[:3, 3]) @ c2w[:3, :3]  # R^T (p - o)
+  depth = -cam[:, 2]
+  safe = np.where(depth > 1e-9, depth, 1.0)
+  k = np.asarray(intrinsics, np.float64)
+  x = k[0, 0] * cam[:, 0] / safe + k[0, 2]
+  y = -k[1, 1] * cam[:, 1] / safe + k[1, 2]
+  return np.stack([x, y], -1), depth

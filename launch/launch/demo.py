@@ -1,6 +1,6 @@
 """The main job on the built-in scene: datagen -> relight -> nerfcast -> eval.
 
-  python -m launch.demo --out runs/demo [--size 64] [--steps 200] [--batch_size 512]
+  python -m launch.demo --out runs/demo [--size 64] [--steps 600] [--batch_size 1024]
 
 1. datagen renders the built-in shiny scene (16 training views, each under a
    different lighting, 8 test views under the reference lighting).
@@ -33,8 +33,10 @@ def main(argv=None) -> int:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--out", type=Path, default=Path("runs/demo"))
   p.add_argument("--size", type=int_at_least(8), default=64, help="image resolution of the built-in scene")
-  p.add_argument("--steps", type=int_at_least(1), default=200, help="nerfcast steps per run (CPU demo scale)")
-  p.add_argument("--batch_size", type=int_at_least(1), default=512, help="nerfcast rays per step")
+  # 600 steps of 1024 rays: about 2 minutes per reconstruction on 2 cores, where the cpu_small
+  # config's test PSNR has levelled off (bench/bench_nerfcast.py, docs/nerfcast.md).
+  p.add_argument("--steps", type=int_at_least(1), default=600, help="nerfcast steps per run (CPU demo scale)")
+  p.add_argument("--batch_size", type=int_at_least(1), default=1024, help="nerfcast rays per step")
   p.add_argument("--checkpoint", type=Path, default=CHECKPOINT, help="relighting model checkpoint")
   args = p.parse_args(argv)
   return run_cli(lambda: _run(args))

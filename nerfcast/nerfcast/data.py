@@ -21,6 +21,12 @@ to where it ends, measured along the ray from its distance to the centre
 (|o - c| -/+ r: the same interval for every ray of a camera, so rays that miss
 the sphere still get a valid, empty interval). Without a bounded box the far
 plane moves out to |o - c| + r * `unbounded_far_factor` for scene contraction.
+
+Empty-space skipping (`hull_resolution` > 0, bounded scenes with masks): the
+visual hull of the training masks (nerfcast.hull) narrows every ray's interval
+to the occupied voxels, train, test and turntable rays alike; training batches
+are drawn from the rays that meet the hull only (the others render the known
+background exactly and have nothing to learn).
 """
 from __future__ import annotations
 
@@ -34,6 +40,7 @@ import numpy as np
 from eval import cameras
 from eval import scene as scene_lib
 from eval.errors import InputError
+from nerfcast import hull as hull_lib
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +56,10 @@ class DataConfig:
   bounds_margin: float = 1.1
   min_near: float = 0.02
   unbounded_far_factor: float = 10.0
+  # Visual-hull voxels per box side for empty-space skipping (0: off). 64 at
+  # 64 px images: a voxel about a pixel's footprint at the object.
+  hull_resolution: int = 64
+  hull_margin_px: float = 1.0
   seed: int = 0
 
   def __post_init__(self):
@@ -133,10 +144,29 @@ class SceneData:
                                              background=self.config.background)
     self.set_bounded(self.bounded)
 
+  def box(self) -> tuple[np.ndarray, np.ndarray]:
+    """The object box: the scene bounds' box enlarged about its centre by `bounds_margin`."""
+    lo, hi = self.scene.bounds.box()
+    mid, half = (lo + hi) / 2, (hi - lo) / 2 * self.config.bounds_margin
+    return mid - half, mid + half
+
   def set_bounded(self, bounded: bool) -> None:
     """(Re)computes the rays for a bounded box (True) or scene contraction (False)."""
     self.bounded = bool(bounded)
+    self.hull = None
+    if self.bounded and self.has_masks and self.config.hull_resolution > 0:
+      split = self.train_split
+      self.hull = hull_lib.carve(split.masks, split.intrinsics, split.camera_to_world, *self.box(),
+                                 resolution=self.config.hull_resolution,
+                                 margin_px=self.config.hull_margin_px)
     self.train = self._split_rays(self.train_split, np.arange(len(self.train_split.names)))
+    self.hull_skip = None
+    if self.hull is not None:
+      hit = float(np.mean(self.train.rays["far"] > self.train.rays["near"]))
+      self.hull_skip = (f"empty space: visual hull of the training masks ({self.config.hull_resolution}^3 voxels, "
+                        f"{100 * self.hull.mean():.0f}% of the box occupied); {100 * hit:.0f}% of training rays "
+                        f"meet it, only those are sampled and trained")
+      log.warning("skip: %s", self.hull_skip)
     self.test = None
     if self.test_split is not None:
       self.test = self._split_rays(self.test_split, np.full(len(self.test_split.names), self.reference_index))
@@ -148,7 +178,17 @@ class SceneData:
   def _split_rays(self, split: scene_lib.SplitData, image_ids) -> SplitRays:
     rays = camera_rays(split.intrinsics, split.camera_to_world, split.height, split.width, image_ids,
                        self.center, self.radius, self.config, self.bounded)
-    return SplitRays(split.names, rays, split.images, split.masks)
+    return SplitRays(split.names, self.narrow_to_hull(rays), split.images, split.masks)
+
+  def narrow_to_hull(self, rays: dict) -> dict:
+    """Rays [..., ] with near/far narrowed to the visual hull (unchanged without one)."""
+    if self.hull is None:
+      return rays
+    lead = rays["near"].shape[:-1]
+    near, far = hull_lib.hull_intervals(self.hull, *self.box(), rays["origins"].reshape(-1, 3),
+                                        rays["directions"].reshape(-1, 3), rays["near"].reshape(-1, 1),
+                                        rays["far"].reshape(-1, 1))
+    return {**rays, "near": near.reshape(lead + (1,)), "far": far.reshape(lead + (1,))}
 
   def turntable_rays(self, num_frames: int, height: int | None = None, width: int | None = None) -> dict:
     """Rays [F, H, W, ...] of cameras orbiting the bounds centre about world up.
@@ -174,9 +214,9 @@ class SceneData:
       direction = np.cos(elevation) * (np.cos(t) * a + np.sin(t) * b) + np.sin(elevation) * up
       c2ws.append(cameras.look_at(self.center + dist * direction, self.center, up))
     c2ws = np.stack(c2ws)
-    return camera_rays(np.repeat(k[None], num_frames, 0), c2ws, h, w,
-                       np.full(num_frames, self.reference_index), self.center, self.radius,
-                       self.config, self.bounded)
+    return self.narrow_to_hull(camera_rays(np.repeat(k[None], num_frames, 0), c2ws, h, w,
+                                           np.full(num_frames, self.reference_index), self.center,
+                                           self.radius, self.config, self.bounded))
 
 
 def flatten(rays: dict) -> dict:
@@ -200,6 +240,9 @@ class RayBatches:
     flat["rgb"] = split.rgb.reshape(-1, 3)
     if split.mask is not None:
       flat["mask"] = split.mask.reshape(-1)
+    if getattr(data, "hull", None) is not None:  # rays outside the hull have nothing to learn
+      keep = flat["far"][:, 0] > flat["near"][:, 0]
+      flat = {k: np.ascontiguousarray(v[keep]) for k, v in flat.items()}
     self.arrays = flat
     self.num_rays = flat["rgb"].shape[0]
     self.batch_size = int(batch_size)

@@ -143,6 +143,12 @@ class NerfCastConfig:
   # and wrecked the geometry: shiny_demo 16px, 100 steps, cast_reflections=False:
   # 10.24 dB with it vs 21.06 dB without (no-reflections baseline 15.30 dB).
   normal_head_geometry_grad: bool = False
+  # Whether the normal tie's density term (normal_density_weight) trains the
+  # geometry. Its gradient is a second derivative of the field (the density
+  # normals are a vjp), the most costly backward pass of the step; off, the
+  # density normals are targets only (as for the orientation loss on
+  # normals_pred) and the step skips it.
+  density_normal_grad: bool = True
   # Loss weights (nerfcast.losses).
   charbonnier_eps: float = 1e-3
   rgb_weight: float = 1.
@@ -334,6 +340,8 @@ class NerfCastModel(nnx.Module):
       (raw, bottleneck), vjp_fn = jax.vjp(raw_fn, centers)
       grad_raw, = vjp_fn((jnp.ones_like(raw), jnp.zeros_like(bottleneck)))
       normals = -nmath.safe_normalize(grad_raw.astype(jnp.float32))
+      if not c.density_normal_grad:
+        normals = jax.lax.stop_gradient(normals)
       density = self._density(raw, centers)
       weights, _, _ = render.compute_alpha_weights(density, tdist, dirs)
     final = self._shade(rays, ids, origins, dirs, radii, near, far, tdist, weights, bottleneck,

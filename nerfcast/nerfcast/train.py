@@ -152,9 +152,8 @@ def fit_to_scene(model_config, data: data_lib.SceneData):
   names = {f.name for f in dataclasses.fields(model_config)}
   changes = {}
   if {"box_min", "box_max"} <= names:
-    lo, hi = data.scene.bounds.box()
-    mid, half = (lo + hi) / 2, (hi - lo) / 2 * data.config.bounds_margin
-    changes["box_min"], changes["box_max"] = tuple(map(float, mid - half)), tuple(map(float, mid + half))
+    lo, hi = data.box()
+    changes["box_min"], changes["box_max"] = tuple(map(float, lo)), tuple(map(float, hi))
   if "background_rgb" in names and data.has_masks:
     changes["background_rgb"] = tuple(map(float, data.config.background))
   return dataclasses.replace(model_config, **changes)
@@ -176,6 +175,8 @@ class Trainer:
     bounded = getattr(self.model_config, "bounded_box", self.data.bounded)
     if bounded != self.data.bounded:  # near/far follow the model's choice
       self.data.set_bounded(bounded)
+    if self.data.hull_skip:
+      self.skips = [*self.skips, self.data.hull_skip]
     self.mesh = sharding.make_mesh(self.config.num_devices)
     sharding.check_batch_size(self.config.batch_size, self.mesh)
     self.compute_dtype = jnp.dtype(self.config.compute_dtype)

@@ -78,3 +78,22 @@ def test_pixel_rays_centre_and_radii():
 def test_pose_problems(bad, needle):
   assert needle in cameras.pose_problem(bad)
   assert cameras.pose_problem(cameras.look_at([1, 2, 3], [0, 0, 0])) is None
+
+
+def test_project_points_inverts_pixel_rays():
+  """Points along each pixel's ray project back onto that pixel's centre, at the right depth."""
+  rng = np.random.default_rng(3)
+  h, w = 5, 7
+  k = cameras.intrinsics_matrix(6.0, 5.0, 3.2, 2.4)
+  c2w = cameras.look_at(np.array([1.5, -2.0, 1.0]), np.zeros(3))
+  rays = cameras.pixel_rays(k[None], c2w[None], h, w)
+  t = rng.uniform(0.5, 4.0, size=(h, w, 1))
+  points = (rays["origins"][0] + t * rays["directions"][0]).reshape(-1, 3)
+  xy, depth = cameras.project_points(k, c2w, points)
+  jj, ii = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing="ij")
+  np.testing.assert_allclose(xy[:, 0], ii.reshape(-1), atol=1e-4)
+  np.testing.assert_allclose(xy[:, 1], jj.reshape(-1), atol=1e-4)
+  forward = -c2w[:3, 2]  # OpenGL: the camera looks down -z
+  np.testing.assert_allclose(depth, (points - c2w[:3, 3]) @ forward, rtol=1e-5)
+  behind = cameras.project_points(k, c2w, (c2w[:3, 3] - forward)[None])[1]
+  assert behind[0] < 0

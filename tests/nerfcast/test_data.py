@@ -21,7 +21,7 @@ def toy(tmp_path_factory):
 
 
 def test_near_far_enclose_the_bounds_for_every_ray(toy):
-  data = data_lib.SceneData(toy)
+  data = data_lib.SceneData(toy, data_lib.DataConfig(hull_resolution=0))  # the hull: test_hull_narrows...
   rays = data_lib.flatten(data.train.rays)
   o, d = rays["origins"].astype(np.float64), rays["directions"].astype(np.float64)
   c, r = np.asarray(data.center), data.radius
@@ -42,6 +42,31 @@ def test_near_far_enclose_the_bounds_for_every_ray(toy):
   # Unbounded (contraction): the far plane moves out.
   data.set_bounded(False)
   assert np.all(data_lib.flatten(data.train.rays)["far"] > rays["far"] * 2)
+
+
+def test_hull_narrows_rays_to_the_object_and_batches_only_those(tmp_path):
+  """Masked scene: every object pixel (train and test) keeps an interval inside the sphere's,
+  most background pixels are emptied, and training batches hold only rays that meet the hull."""
+  root = tmp_path / "toy"
+  write_toy_scene(root, num_train=8, num_test=3, size=24)
+  data = data_lib.SceneData(root)
+  plain = data_lib.SceneData(root, data_lib.DataConfig(hull_resolution=0))
+  assert data.hull is not None and plain.hull is None
+  for split, ref in ((data.train, plain.train), (data.test, plain.test)):
+    near, far = split.rays["near"][..., 0], split.rays["far"][..., 0]
+    obj = split.mask > 0.5
+    assert np.all(far[obj] > near[obj]), "an object pixel lost its interval"
+    assert np.all(near >= ref.rays["near"][..., 0] - 1e-6) and np.all(far <= ref.rays["far"][..., 0] + 1e-6)
+    assert np.mean(far[~obj] > near[~obj]) < 0.6
+    # The toy sphere (radius 0.5 at the origin): its analytic hits lie inside the narrowed interval.
+    o, d = split.rays["origins"][obj].astype(np.float64), split.rays["directions"][obj].astype(np.float64)
+    b = np.sum(o * d, -1)
+    t_hit = -b - np.sqrt(np.maximum(b * b - (np.sum(o * o, -1) - 0.25), 0))
+    assert np.all(near[obj] <= t_hit + 1e-5) and np.all(far[obj] >= t_hit - 1e-5)
+  batches = data_lib.RayBatches(data, 64)
+  assert batches.num_rays == int(np.sum(data.train.rays["far"] > data.train.rays["near"]))
+  batch = batches.batch(0)
+  assert np.all(batch["far"] > batch["near"])
 
 
 def test_image_set_selects_the_extra_images_and_errors_name_the_file(toy, tmp_path):

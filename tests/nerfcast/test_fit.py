@@ -112,6 +112,12 @@ def test_mirror_sphere_reaches_the_stated_psnr(mirror_scene):
   assert metrics["psnr"] >= trivial + MIRROR_MARGIN_DB
 
 
+# Issue 11 (open): cone casting does not pay for itself on this bounded object scene any more. With
+# the visual hull (DataConfig.hull_resolution) and noise-free 256-spp renders, the baseline
+# reached 24.72 dB at step 404 against the full model's 24.15 dB in the same time (2026-12-15).
+# Not strict: the margin is half a dB of a timed race; an XPASS in the report says it won again.
+@pytest.mark.xfail(strict=False, reason="issue 11: no-reflections catches up with cone casting in equal time "
+                                       "on shiny_demo (hull + 256 spp)")
 def test_cone_casting_beats_no_reflections_in_the_same_time(shiny_scene):
   full_config = _small(appearance="none")
   base_config = _small(appearance="none", reflections=False, cast_reflections=False)

@@ -99,3 +99,15 @@ def test_display_images_with_saturated_highlights_are_unsure(scenes, tmp_path):
   for name in ("mirror", "al_rough", "diffuse_grey"):
     verdict, why = _verdict(_without_materials(scenes[("sphere", name)], tmp_path, hdr=False))
     assert verdict == "unsure" and "saturated" in why, (name, why)
+
+
+def test_builtin_demo_scenes_diffuse_twin_skips_cones_shiny_keeps_them(tmp_path):
+  """The bench's built-in pair: `diffuse_demo` (matte paint) drops cone casting from its
+  provenance; `shiny_demo` (glossy plastic, gold) keeps it."""
+  import datagen
+  decided = {}
+  for name in ("diffuse_demo", "shiny_demo"):
+    root = datagen.builtin_scene(name, tmp_path / name, size=16, num_train=2, num_test=1, spp=4).root
+    config, fired = skips.apply_skips(NerfCastConfig(), data_lib.SceneData(root), skips.SkipConfig())
+    decided[name] = config.cast_reflections
+  assert decided == {"diffuse_demo": False, "shiny_demo": True}

@@ -1,0 +1,121 @@
+"""Empty-space skipping from masks: the visual hull and the ray intervals inside it.
+
+An object scene with masks says, in every training view, which pixels see
+nothing: no sample along such a pixel's ray needs the field. `carve` keeps the
+voxels of the object box whose centres project onto the (dilated) mask in
+every view that sees them (a view a voxel falls outside or behind does not
+carve it); a centre may land as far off the mask as the voxel's projected
+half-diagonal plus `margin_px`, so the hull keeps every voxel that overlaps
+the object, even at the silhouette's edge. `hull_intervals` marches each ray through the
+occupancy and narrows its [near, far] to the first and last occupied voxel (with
+a voxel of padding each side); a ray that meets no occupied voxel gets an empty
+interval (near = far), which renders as the known background.
+
+Everything here is numpy, run once when a scene is loaded.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from eval import cameras
+
+
+def _voxel_centres(box_min, box_max, resolution: int) -> np.ndarray:
+  """[R, R, R, 3] centres of the box's voxels (index order x, y, z)."""
+  lo, hi = np.asarray(box_min, np.float64), np.asarray(box_max, np.float64)
+  axes = [lo[d] + (np.arange(resolution) + 0.5) * (hi[d] - lo[d]) / resolution for d in range(3)]
+  return np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+
+
+def _pixel_distance(mask: np.ndarray, cap: int) -> np.ndarray:
+  """Chessboard distance in pixels from each pixel of [H, W] bool to the mask (capped at `cap`)."""
+  dist = np.where(mask, 0, cap).astype(np.int32)
+  grown = mask.copy()
+  h, w = mask.shape
+  for d in range(1, cap):
+    padded = np.pad(grown, 1)
+    nxt = grown.copy()
+    for dy in range(3):
+      for dx in range(3):
+        nxt |= padded[dy:dy + h, dx:dx + w]
+    dist[nxt & ~grown] = d
+    grown = nxt
+  return dist
+
+
+def _dilate3d(occ: np.ndarray) -> np.ndarray:
+  """Binary dilation of [R, R, R] by the 3x3x3 cube."""
+  padded = np.pad(occ, 1)
+  r = occ.shape
+  out = np.zeros_like(occ)
+  for dx in range(3):
+    for dy in range(3):
+      for dz in range(3):
+        out |= padded[dx:dx + r[0], dy:dy + r[1], dz:dz + r[2]]
+  return out
+
+
+def carve(masks, intrinsics, camera_to_world, box_min, box_max, resolution: int = 64,
+          margin_px: float = 1.0) -> np.ndarray:
+  """Visual hull occupancy [R, R, R] bool of the box from N views' masks [N, H, W]."""
+  masks = np.asarray(masks) > 0.5
+  centres = _voxel_centres(box_min, box_max, resolution).reshape(-1, 3)
+  voxel = float(np.max((np.asarray(box_max) - np.asarray(box_min)) / resolution))
+  keep = np.ones(len(centres), bool)
+  for mask, k, c2w in zip(masks, intrinsics, camera_to_world):
+    h, w = mask.shape
+    xy, depth = cameras.project_points(k, c2w, centres)
+    col, row = np.floor(xy[:, 0]).astype(np.int64), np.floor(xy[:, 1]).astype(np.int64)
+    seen = (depth > 1e-6) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    # Each voxel's projected half-diagonal, in pixels: how far off the mask its
+    # centre may land while the voxel still overlaps it.
+    focal = float(max(k[0, 0], k[1, 1]))
+    reach = focal * 0.5 * np.sqrt(3.0) * voxel / np.maximum(depth[seen], 1e-6) + margin_px
+    cap = int(np.ceil(min(np.max(reach, initial=0.0), max(h, w)))) + 1
+    dist = _pixel_distance(mask, cap)
+    hit = np.zeros(len(centres), bool)
+    hit[seen] = dist[row[seen], col[seen]] <= np.ceil(reach)
+    keep &= ~seen | hit
+  return keep.reshape((resolution,) * 3)
+
+
+def hull_intervals(occupancy, box_min, box_max, origins, directions, near, far,
+                   chunk: int = 16384) -> tuple[np.ndarray, np.ndarray]:
+  """Per-ray [near, far] narrowed to the occupied voxels.
+
+  occupancy [R, R, R] bool over the box; origins, directions [P, 3]; near, far
+  [P, 1] -> near, far [P, 1] float32 (near = far for rays that meet no occupied
+  voxel). Marches at half a voxel through the occupancy grown by one voxel.
+  """
+  # Marching the occupancy grown by one voxel finds every ray that enters an
+  # occupied voxel, even at a corner: the grown block holds a ball of one voxel
+  # around each of its points, so the ray spends over a voxel in it (more than a
+  # march step), on both sides of every occupied point it crosses.
+  occ = _dilate3d(np.asarray(occupancy, bool))
+  res = np.asarray(occ.shape)
+  lo, hi = np.asarray(box_min, np.float64), np.asarray(box_max, np.float64)
+  cell = (hi - lo) / res
+  step = 0.5 * float(np.min(cell))
+  near = np.asarray(near, np.float64).reshape(-1)
+  far = np.asarray(far, np.float64).reshape(-1)
+  out_near, out_far = near.copy(), near.copy()
+  for s in range(0, len(near), chunk):
+    sl = slice(s, s + chunk)
+    n, f = near[sl], far[sl]
+    num = max(int(np.ceil(np.max(f - n, initial=0.0) / step)), 1)
+    t = n[:, None] + (np.arange(num) + 0.5) * step  # [C, K]
+    inside_interval = t < f[:, None]
+    pts = origins[sl, None, :].astype(np.float64) + t[..., None] * directions[sl, None, :]
+    idx = np.floor((pts - lo) / cell).astype(np.int64)
+    in_box = np.all((idx >= 0) & (idx < res), -1) & inside_interval
+    idx = np.clip(idx, 0, res - 1)
+    occupied = in_box & occ[idx[..., 0], idx[..., 1], idx[..., 2]]
+    any_hit = occupied.any(-1)
+    first = np.argmax(occupied, -1)
+    last = num - 1 - np.argmax(occupied[:, ::-1], -1)
+    rows = np.arange(len(n))
+    t_first = np.maximum(t[rows, first] - step, n)
+    t_last = np.minimum(t[rows, last] + step, f)
+    out_near[sl] = np.where(any_hit, t_first, n)
+    out_far[sl] = np.where(any_hit, np.maximum(t_last, t_first), n)
+  return out_near.astype(np.float32)[:, None], out_far.astype(np.float32)[:, None]

@@ -1,0 +1,113 @@
+"""Visual hull and ray intervals (nerfcast.hull) against analytic spheres and brute-force marching."""
+import numpy as np
+import pytest
+
+from eval import cameras
+from eval.toy_scene import shade_sphere
+from eval.scene import Intrinsics
+from nerfcast import hull
+
+BOX = (np.array([-1.0, -1.0, -1.0]), np.array([1.0, 1.0, 1.0]))
+RADIUS = 0.5  # eval.toy_scene's sphere
+
+
+def _views(n, size=32, seed=0):
+  rng = np.random.default_rng(seed)
+  focal = size * 1.2
+  intr = Intrinsics(focal, focal, size / 2, size / 2, size, size)
+  c2ws, masks = [], []
+  for _ in range(n):
+    v = rng.normal(size=3)
+    c2w = cameras.look_at(2.5 * v / np.linalg.norm(v), np.zeros(3))
+    c2ws.append(c2w)
+    masks.append(shade_sphere(c2w, intr, 0)[1])
+  return np.stack(masks), np.repeat(intr.matrix()[None], n, 0), np.stack(c2ws)
+
+
+@pytest.fixture(scope="module")
+def sphere_hull():
+  masks, ks, c2ws = _views(16)
+  return hull.carve(masks, ks, c2ws, *BOX, resolution=32, margin_px=1.0), (masks, ks, c2ws)
+
+
+def _centres(res):
+  axis = -1.0 + (np.arange(res) + 0.5) * 2.0 / res
+  return np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1)
+
+
+def test_hull_holds_the_sphere_and_carves_the_rest(sphere_hull):
+  occ, (masks, ks, c2ws) = sphere_hull
+  centres = _centres(32).reshape(-1, 3)
+  r = np.linalg.norm(centres, axis=-1).reshape(occ.shape)
+  voxel = 2.0 / 32
+  assert occ[r <= RADIUS + 0.5 * voxel].all(), "a voxel overlapping the object was carved"
+  seen_by = sum(_seen(k, c2w, centres, 32) for k, c2w in zip(ks, c2ws)).reshape(occ.shape)
+  assert not occ[(r > 1.0) & (seen_by >= 3)].any(), "voxels well outside the sphere, seen by 3 views, were kept"
+  sphere_volume = 4 / 3 * np.pi * RADIUS**3
+  well_seen = seen_by >= 3
+  # 32 px masks: the pixel margins and 16 views' hull keep about 2-3x the sphere (the box is 15x).
+  assert np.sum(occ & well_seen) * voxel**3 < 4 * sphere_volume
+
+
+def _seen(k, c2w, points, size):
+  xy, depth = cameras.project_points(k, c2w, points)
+  return (depth > 0) & np.all((xy >= 0) & (xy < size), -1)
+
+
+def test_unseen_voxels_are_kept():
+  """A view carves only what it sees: an empty mask carves the voxels whose centres it sees, nothing else."""
+  masks, ks, c2ws = _views(1)
+  occ = hull.carve(np.zeros_like(masks), ks, c2ws, *BOX, resolution=16)
+  seen = _seen(ks[0], c2ws[0], _centres(16).reshape(-1, 3), 32).reshape(occ.shape)
+  assert occ[~seen].all()
+  assert seen.any() and not occ[seen].any()
+
+
+def _brute_force(occ, origins, directions, near, far, substeps=40):
+  """First and last point of each ray inside an occupied voxel, by dense marching."""
+  res = occ.shape[0]
+  cell = 2.0 / res
+  out = []
+  for o, d, n, f in zip(origins, directions, near[:, 0], far[:, 0]):
+    t = np.linspace(n, f, int((f - n) / cell * substeps) + 2)
+    idx = np.floor((o + t[:, None] * d + 1.0) / cell).astype(int)
+    ok = np.all((idx >= 0) & (idx < res), -1)
+    hit = np.zeros(len(t), bool)
+    hit[ok] = occ[idx[ok, 0], idx[ok, 1], idx[ok, 2]]
+    out.append((t[hit].min(), t[hit].max()) if hit.any() else None)
+  return out
+
+
+def test_intervals_contain_every_occupied_stretch(sphere_hull):
+  occ, (masks, ks, c2ws) = sphere_hull
+  rng = np.random.default_rng(1)
+  o = rng.normal(size=(300, 3))
+  o = 3.0 * o / np.linalg.norm(o, axis=-1, keepdims=True)
+  d = -o + rng.normal(size=(300, 3)) * 0.8
+  d /= np.linalg.norm(d, axis=-1, keepdims=True)
+  near, far = np.full((300, 1), 0.5), np.full((300, 1), 6.0)
+  n2, f2 = hull.hull_intervals(occ, *BOX, o, d, near, far)
+  truth = _brute_force(occ, o, d, near, far)
+  voxel = 2.0 / 32
+  misses, slack = 0, []
+  for (a, b), tn, tf in zip([(x if x else (None, None)) for x in truth], n2[:, 0], f2[:, 0]):
+    if a is None:  # it may still pass within a voxel of the hull: then it keeps a short interval
+      misses += tn == tf
+      continue
+    assert tn <= a + 1e-4 and tf >= b - 1e-4, "the interval cut an occupied stretch"
+    slack += [a - tn, tf - b]
+  assert 0 < misses < 300
+  # Grown by a voxel (up to sqrt(3) voxels along an oblique ray) and padded by a march step; a ray
+  # grazing a face may run longer beside it.
+  assert np.median(slack) < 2.5 * voxel and np.max(slack) < 8 * voxel
+
+
+def test_every_object_pixel_of_a_new_view_meets_the_hull(sphere_hull):
+  occ, _ = sphere_hull
+  masks, ks, c2ws = _views(6, seed=9)  # views the hull was not carved from
+  rays = cameras.pixel_rays(ks, c2ws, 32, 32)
+  o, d = rays["origins"].reshape(-1, 3), rays["directions"].reshape(-1, 3)
+  near, far = hull.hull_intervals(occ, *BOX, o, d, np.full((len(o), 1), 0.1), np.full((len(o), 1), 5.0))
+  hit = (far > near)[:, 0]
+  assert hit[masks.reshape(-1) > 0.5].all()
+  assert hit.mean() < 0.8 * 1.0 and hit.mean() > (masks > 0.5).mean()
