@@ -39,7 +39,10 @@ from eval.errors import InputError, int_at_least, run_cli
 from eval.scene import load_scene, load_split, save_scene
 from relight import conditioning
 from relight import data as data_lib
+from relight import schedule as schedule_lib
 from relight import train as train_lib
+from relight import unet as unet_lib
+from relight import vae as vae_lib
 
 EXPORT_FILE = "relight_export.json"
 PARAMS_FILE = "params.npz"
@@ -143,7 +146,6 @@ def _read_export(checkpoint: Path):
 
 def load_model(checkpoint) -> LoadedModel:
   checkpoint = Path(checkpoint)
-  lib = train_lib.model_lib()
   if (checkpoint / EXPORT_FILE).exists():
     record, flat = _read_export(checkpoint)
     params = {"unet": {k[4:]: v for k, v in flat.items() if k.startswith("unet")},
@@ -156,13 +158,13 @@ def load_model(checkpoint) -> LoadedModel:
   if record.get("latent_scale") is None:
     raise InputError(checkpoint, "checkpoint has no latent scale (VAE stage only)")
   try:
-    unet_cfg = _config(lib.UNetConfig, record["unet_config"])
-    vae_cfg = _config(lib.VAEConfig, record["vae_config"])
+    unet_cfg = _config(unet_lib.UNetConfig, record["unet_config"])
+    vae_cfg = _config(vae_lib.VAEConfig, record["vae_config"])
   except (KeyError, TypeError, ValueError, AttributeError) as e:
     raise InputError(checkpoint / EXPORT_FILE, f"bad model config in the record ({type(e).__name__}: {e})") from None
   models = []
-  for name, make in (("unet", lambda: lib.MultiviewUNet(unet_cfg, rngs=nnx.Rngs(0))),
-                     ("vae", lambda: lib.KLAutoencoder(vae_cfg, rngs=nnx.Rngs(0)))):
+  for name, make in (("unet", lambda: unet_lib.MultiviewUNet(unet_cfg, rngs=nnx.Rngs(0))),
+                     ("vae", lambda: vae_lib.KLAutoencoder(vae_cfg, rngs=nnx.Rngs(0)))):
     graph, template, rest = nnx.split(nnx.eval_shape(make), nnx.Param, ...)
     models.append(nnx.merge(graph, _unflat(nnx.to_pure_dict(template), params[name], checkpoint), rest))
   return LoadedModel(models[0], models[1], float(record["latent_scale"]), int(record["image_size"]),
@@ -232,7 +234,7 @@ def _relight_group(model: LoadedModel, inputs, c2w, intrinsics, *, steps, guidan
   """inputs [N, S, S, 3] in [-1, 1] (view 0 the reference) -> relit [N, S, S, 3] in [-1, 1]."""
   relit = conditioning.relit_images(model.unet, model.vae, model.latent_scale, inputs[None], c2w[None],
                                     intrinsics[None], steps=steps, guidance=guidance, sampler=sampler,
-                                    rng=rng, schedule=train_lib.model_lib().NoiseSchedule())
+                                    rng=rng, schedule=schedule_lib.NoiseSchedule())
   return np.asarray(relit[0])
 
 

@@ -32,7 +32,10 @@ import jax.numpy as jnp
 from flax import nnx
 
 from relight import mesh as mesh_lib
+from relight import schedule as schedule_lib
 from relight import train as train_lib
+from relight import unet as unet_lib
+from relight import vae as vae_lib
 
 PAPER = {"image_size": 512, "frames": 64, "compute_dtype": "bfloat16"}
 TINY = {"image_size": 32, "frames": 4, "compute_dtype": "float32"}
@@ -48,20 +51,19 @@ def unet_train_step(*, config: str = "paper", fsdp: int = 1, frames: int | None 
 
   remat: recompute each UNet block's activations in the backward pass (UNetConfig.remat).
   """
-  lib = train_lib.model_lib()
   preset = dict(PAPER if config == "paper" else TINY)
   frames = frames or preset["frames"]
   image_size = image_size or preset["image_size"]
-  unet_cfg = lib.UNetConfig.paper() if config == "paper" else lib.UNetConfig()
+  unet_cfg = unet_lib.UNetConfig.paper() if config == "paper" else unet_lib.UNetConfig()
   if remat:
     unet_cfg = dataclasses.replace(unet_cfg, remat=True)
-  vae_cfg = lib.VAEConfig.paper() if config == "paper" else lib.VAEConfig()
+  vae_cfg = vae_lib.VAEConfig.paper() if config == "paper" else vae_lib.VAEConfig()
   latent = image_size // vae_cfg.downsampling
   mesh = mesh_lib.make_mesh(None, fsdp)
   batch = per_device_batch * mesh_lib.batch_parallelism(mesh)
   dtype = jnp.dtype(preset["compute_dtype"])
 
-  abstract = nnx.eval_shape(lambda: lib.MultiviewUNet(unet_cfg, rngs=nnx.Rngs(0)))
+  abstract = nnx.eval_shape(lambda: unet_lib.MultiviewUNet(unet_cfg, rngs=nnx.Rngs(0)))
   graph, params, rest = nnx.split(abstract, nnx.Param, ...)
   params = nnx.to_pure_dict(params)
   tx = train_lib.optimizer(1.0)
@@ -71,7 +73,7 @@ def unet_train_step(*, config: str = "paper", fsdp: int = 1, frames: int | None 
   latent_batch = {"target_latents": latents, "cond_latents": latents,
                   "raymaps": jax.ShapeDtypeStruct((batch, frames, latent, latent, 6), jnp.float32),
                   "reference_map": jax.ShapeDtypeStruct((batch, frames, latent, latent, 1), jnp.float32)}
-  fns = train_lib.StepFns(graph, rest, None, None, None, tx, lib.NoiseSchedule(), 0.9999, 0.0, 0.1, dtype)
+  fns = train_lib.StepFns(graph, rest, None, None, None, tx, schedule_lib.NoiseSchedule(), 0.9999, 0.0, 0.1, dtype)
   state_sh = mesh_lib.state_shardings(mesh, part)
   rep = mesh_lib.replicated(mesh)
   step = jax.jit(lambda p, b, r, lr, s: fns.unet_update(p, b, r, lr, s),

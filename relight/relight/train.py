@@ -29,15 +29,12 @@ import argparse
 import csv
 import dataclasses
 import functools
-import importlib
-import inspect
 import json
 import math
 import signal
 import sys
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import gin
 import jax
@@ -50,37 +47,11 @@ from relight import checkpoint as ckpt_lib
 from relight import conditioning
 from relight import data as data_lib
 from relight import heldout as heldout_lib
+from relight import losses as losses_lib
 from relight import mesh as mesh_lib
-
-# ----------------------------------------------------------------------------- model seam
-
-_MODEL_LIB = None
-
-
-def set_model_lib(lib) -> None:
-  """Replaces the model functions (tests use a stand-in of the same interface)."""
-  global _MODEL_LIB
-  _MODEL_LIB = lib
-
-
-def model_lib():
-  """The model interface the trainer uses (relight.unet / vae / raymap / diffusion)."""
-  global _MODEL_LIB
-  if _MODEL_LIB is None:
-    unet = importlib.import_module("relight.unet")
-    vae = importlib.import_module("relight.vae")
-    raymap = importlib.import_module("relight.raymap")
-    losses = importlib.import_module("relight.losses")
-    sampling = importlib.import_module("relight.sampling")
-    schedule = importlib.import_module("relight.schedule")
-    _MODEL_LIB = SimpleNamespace(
-        UNetConfig=unet.UNetConfig, MultiviewUNet=unet.MultiviewUNet,
-        VAEConfig=vae.VAEConfig, KLAutoencoder=vae.KLAutoencoder, host_init=unet.host_init,
-        raymaps=raymap.raymaps, diffusion_loss=losses.diffusion_loss,
-        vae_loss=losses.vae_loss, decoder_loss=losses.decoder_loss, sample=sampling.sample,
-        NoiseSchedule=schedule.NoiseSchedule)
-  return _MODEL_LIB
-
+from relight import schedule as schedule_lib
+from relight import unet as unet_lib
+from relight import vae as vae_lib
 
 # ----------------------------------------------------------------------------- config
 
@@ -146,15 +117,11 @@ def optimizer(clip_norm: float, b1: float = 0.9, b2: float = 0.999, eps: float =
 
 
 def build_models(unet_config, vae_config, seed: int):
-  """(unet, vae) NNX modules; parameters do not depend on N."""
-  lib = model_lib()
-  make_unet = lambda: lib.MultiviewUNet(unet_config, rngs=nnx.Rngs(seed))
-  make_vae = lambda: lib.KLAutoencoder(vae_config, rngs=nnx.Rngs(seed + 1))
-  host_init = getattr(lib, "host_init", None)
-  if host_init is None:  # flax's own init
-    return make_unet(), make_vae()
-  # numpy draws on the host: eager flax init compiles one program per shape.
-  return host_init(make_unet, seed), host_init(make_vae, seed + 1)
+  """(unet, vae) NNX modules; parameters do not depend on N. Parameters are drawn
+  on the host by numpy: eager flax init compiles one program per shape."""
+  unet = unet_lib.host_init(lambda: unet_lib.MultiviewUNet(unet_config, rngs=nnx.Rngs(seed)), seed)
+  vae = unet_lib.host_init(lambda: vae_lib.KLAutoencoder(vae_config, rngs=nnx.Rngs(seed + 1)), seed + 1)
+  return unet, vae
 
 
 def split_params(model):
@@ -216,11 +183,10 @@ class StepFns:
     """One VAE update on the batch's inputs and targets as single images."""
     images = jnp.concatenate([batch["inputs"], batch["targets"]], axis=1)
     images = images.reshape((-1,) + images.shape[2:])
-    lib = model_lib()
 
     def loss_fn(params):
       vae = nnx.merge(self.vae_graph, params, self.vae_rest)
-      return lib.vae_loss(vae, images, rng, kl_weight=self.kl_weight, lpips_fn=self.vae_lpips_fn(),
+      return losses_lib.vae_loss(vae, images, rng, kl_weight=self.kl_weight, lpips_fn=self.vae_lpips_fn(),
                           lpips_weight=self.vae_lpips_weight)
 
     (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["vae"]["params"])
@@ -238,7 +204,7 @@ class StepFns:
 
     def loss_fn(decoder):
       model = nnx.merge(self.vae_graph, dict(vae["ema"], decoder=decoder), self.vae_rest)
-      return model_lib().decoder_loss(model, images)
+      return losses_lib.decoder_loss(model, images)
 
     (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(vae["params"]["decoder"])
     all_grads = dict(jax.tree.map(jnp.zeros_like, vae["params"]), decoder=grads)
@@ -256,14 +222,10 @@ class StepFns:
     return dict(cond, target_latents=conditioning.encode_latents(vae, batch["targets"], latent_scale))
 
   def unet_update(self, unet_part, latent_batch, rng, lr, step):
-    lib = model_lib()
-    kwargs = {}
-    if "compute_dtype" in inspect.signature(lib.diffusion_loss).parameters:
-      kwargs["compute_dtype"] = self.compute_dtype
-
     def loss_fn(params):
       unet = nnx.merge(self.unet_graph, params, self.unet_rest)
-      return lib.diffusion_loss(unet, latent_batch, rng, self.schedule, drop_prob=self.drop_prob, **kwargs)
+      return losses_lib.diffusion_loss(unet, latent_batch, rng, self.schedule, drop_prob=self.drop_prob,
+                                       compute_dtype=self.compute_dtype)
 
     (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(unet_part["params"])
     part = apply_update(unet_part, grads, self.unet_tx, lr, self.ema_decay, step)
@@ -486,13 +448,12 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
     `heldout_frames` views every `heldout_every` denoiser steps and at each stage end
     (HeldoutScorer: heldout.csv, heldout.png). Single-process runs only.
   """
-  lib = model_lib()
   out = Path(out)
   paths = dataset if isinstance(dataset, (list, tuple)) else [dataset]
   scene_paths = [p for d in paths for p in data_lib.dataset_scene_paths(d)]  # before writing anything
   out.mkdir(parents=True, exist_ok=True)
-  unet_config = unet_config or lib.UNetConfig()
-  vae_config = vae_config or lib.VAEConfig()
+  unet_config = unet_config or unet_lib.UNetConfig()
+  vae_config = vae_config or vae_lib.VAEConfig()
   vae_stage = as_stage(dict({"frames": 1, "steps": 0, "lr": 1e-4}, **(vae_stage or {})))
   tail = (as_stage(dict({"frames": 1}, **decoder_stage)),) if decoder_stage and decoder_stage.get("steps") else ()
   plan = Plan((vae_stage,) + tuple(as_stage(s) for s in stages) + tail)
@@ -529,7 +490,7 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
            "step": jnp.zeros((), jnp.int32)}
   shardings = mesh_lib.state_shardings(mesh, state)
   fns = StepFns(unet_graph, unet_rest, vae_graph, vae_rest, vae_tx, unet_tx,
-                lib.NoiseSchedule(), ema_decay, kl_weight, drop_prob, dtype,
+                schedule_lib.NoiseSchedule(), ema_decay, kl_weight, drop_prob, dtype,
                 vae_lpips_weight=float(vae_lpips_weight), vae_lpips_net=vae_lpips_net,
                 vae_lpips_params=lpips_params)
 
@@ -684,7 +645,6 @@ def _main(args) -> int:
   from eval.gin_files import parse_gin
   if args.coordinator:
     jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
-  model_lib()  # registers the model's gin configurables (UNetConfig, VAEConfig, NoiseSchedule)
   parse_gin(args.gin_configs, args.gin_bindings, bindings_flag="--gin_bindings")
   from eval.errors import InputError
   try:
