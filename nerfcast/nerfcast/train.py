@@ -49,6 +49,8 @@ from eval import metrics as eval_metrics
 from eval import gin_files
 from eval.errors import InputError, run_cli
 from nerfcast import data as data_lib
+from nerfcast import losses as losses_lib
+from nerfcast import model as model_lib
 from nerfcast import render_views
 from nerfcast import sharding
 from nerfcast import skips as skips_lib
@@ -57,16 +59,6 @@ log = logging.getLogger(__name__)
 
 CSV_FIELDS = ("step", "train_seconds", "wall_seconds", "train_loss", "train_psnr",
               "test_psnr", "test_ssim", "test_lpips")
-
-
-def _model_lib():
-  from nerfcast import model
-  return model
-
-
-def _losses_lib():
-  from nerfcast import losses
-  return losses
 
 
 class GinConfigError(InputError):
@@ -109,7 +101,6 @@ class TrainConfig:
 
 def parse_gin(config_files=(), bindings=()) -> None:
   """Parses gin files and bindings; raises GinConfigError naming the culprit."""
-  _model_lib()  # registers NerfCastConfig with gin
   try:
     gin_files.parse_gin(config_files, bindings, bindings_flag="--gin_bindings")
   except InputError as e:
@@ -124,7 +115,7 @@ def configs_from_gin(image_set: str | None = None) -> dict:
   """
   try:
     configs = {"train": TrainConfig(), "data": data_lib.DataConfig(), "skip": skips_lib.SkipConfig(),
-               "model": _model_lib().NerfCastConfig()}
+               "model": model_lib.NerfCastConfig()}
   except (ValueError, TypeError) as e:
     raise GinConfigError("--gin_configs/--gin_bindings", f"bad value in the gin config: {e}") from None
   if image_set is not None:
@@ -168,7 +159,6 @@ class Trainer:
                skip_config: skips_lib.SkipConfig | None = None, load_test: bool = True):
     self.config = train_config or TrainConfig()
     self.run_dir = Path(run_dir) if run_dir is not None else None
-    model_lib = _model_lib()
     base_model_config = model_config if model_config is not None else model_lib.NerfCastConfig()
     self.data = data_lib.SceneData(scene_dir, data_config, load_test=load_test)
     self.model_config, self.skips = skips_lib.apply_skips(base_model_config, self.data, skip_config)
@@ -196,7 +186,7 @@ class Trainer:
   # ------------------------------------------------------------------ jitted step
   def _make_train_step(self):
     model_gd, opt_gd, model_config = self.model_graphdef, self.opt_graphdef, self.model_config
-    compute_dtype, losses = self.compute_dtype, _losses_lib()
+    compute_dtype = self.compute_dtype
     rep, batch_sh = sharding.replicated(self.mesh), sharding.batch_sharding(self.mesh)
 
     @functools.partial(jax.jit, in_shardings=(rep, batch_sh, rep), out_shardings=(rep, rep),
@@ -207,7 +197,7 @@ class Trainer:
 
       def loss_fn(model):
         outputs = model(batch, rng=rng, train=True, compute_dtype=compute_dtype)
-        return losses.compute_losses(outputs, batch, model_config)
+        return losses_lib.compute_losses(outputs, batch, model_config)
 
       (loss, stats), grads = nnx.value_and_grad(loss_fn, has_aux=True)(model)
       optimizer.update(model, grads)
