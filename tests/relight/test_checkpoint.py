@@ -1,5 +1,6 @@
-"""Checkpoints of a real run: kill -9 then resume continues identically;
-SIGTERM writes a checkpoint (with the data-iterator state) and exits."""
+"""Checkpoints of a real run (the real UNet and VAE, tiny): kill -9 then resume
+continues identically; SIGTERM writes a checkpoint (with the data-iterator state)
+and exits."""
 import os
 import re
 import signal
@@ -12,11 +13,11 @@ import jax
 import numpy as np
 import pytest
 
-import train_standin
+import relight_tiny
 from relight import train
 
-train_standin.install()
-RUNNER = str(Path(train_standin.__file__))
+relight_tiny.share_compiled_programs()
+RUNNER = str(Path(relight_tiny.__file__))  # the train CLI, batches optionally delayed
 LONG = dict(stages=[{"frames": 2, "steps": 10, "lr": 3e-3}, {"frames": 4, "steps": 4, "lr": 3e-3}],
             num_devices=2)
 TOTAL = 2 + 10 + 4
@@ -24,12 +25,12 @@ TOTAL = 2 + 10 + 4
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-  return train_standin.write_toy_dataset(tmp_path_factory.mktemp("ds"), num_scenes=3, num_train=5, size=16)
+  return relight_tiny.write_toy_dataset(tmp_path_factory.mktemp("ds"), num_scenes=3, num_train=5, size=16)
 
 
 def launch(out, dataset, delay="0"):
   cmd = [sys.executable, RUNNER, "--out", str(out), "--gin_bindings",
-         *train_standin.gin_bindings(dataset, **LONG)]
+         *relight_tiny.gin_bindings(dataset, **LONG)]
   env = dict(os.environ, RELIGHT_TEST_BATCH_DELAY=delay)
   return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -49,7 +50,7 @@ def wait_for_rows(proc, out, rows, timeout=240):
 
 def test_resume_after_kill9_continues_identically(dataset, tmp_path):
   reference = tmp_path / "uninterrupted"
-  ref = train.train(reference, dataset=dataset, **dict(train_standin.TINY_RUN, **LONG))
+  ref = train.train(reference, dataset=dataset, **dict(relight_tiny.TINY_RUN, **LONG))
   assert ref["step"] == TOTAL
 
   out = tmp_path / "killed"
@@ -67,8 +68,8 @@ def test_resume_after_kill9_continues_identically(dataset, tmp_path):
   assert proc.returncode == 0, err[-3000:]
   resumed_from = int(re.search(r"resumed from step (\d+)", err).group(1))
   assert 2 <= resumed_from <= killed_at
-  np.testing.assert_allclose(train_standin.read_losses(out), train_standin.read_losses(reference), rtol=1e-6)
-  got, record = train_standin.final_params(out)
+  np.testing.assert_allclose(relight_tiny.read_losses(out), relight_tiny.read_losses(reference), rtol=1e-6)
+  got, record = relight_tiny.final_params(out, like=ref["state"])
   assert record["stage"] == 2
   want = jax.device_get(ref["state"])
   for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
@@ -84,7 +85,7 @@ def test_sigterm_writes_a_checkpoint_and_exits(dataset, tmp_path):
   assert proc.returncode == 0, err[-3000:]
   step = int(re.search(r"SIGTERM: wrote checkpoint at step (\d+)", err).group(1))
   assert 5 <= step < TOTAL
-  state, record = train_standin.final_params(out)
+  state, record = relight_tiny.final_params(out)
   assert int(state["step"]) == step
   # One batch of 8 per step over 3 scenes: the iterator is at sample 8 * step.
   assert (record["data"]["epoch"], record["data"]["position"]) == divmod(8 * step, 3)

@@ -3,21 +3,21 @@ scenes are skipped with a message; export/load of an inference checkpoint."""
 import numpy as np
 import pytest
 
-import train_standin
+import relight_tiny
 from eval.importers import import_nerf_synthetic
 from eval.scene import load_scene, load_split
 from eval.toy_scene import write_toy_scene
 from relight import cli, train
 from nerf_synthetic_folder import write_nerf_synthetic
 
-train_standin.install()
+relight_tiny.share_compiled_programs()
 
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
   root = tmp_path_factory.mktemp("cli")
-  dataset = train_standin.write_toy_dataset(root / "ds", num_scenes=2, num_train=4, size=16)
-  run = dict(train_standin.TINY_RUN, stages=[{"frames": 3, "steps": 2, "lr": 1e-3}], checkpoint_every=10)
+  dataset = relight_tiny.write_toy_dataset(root / "ds", num_scenes=2, num_train=4, size=16)
+  run = dict(relight_tiny.TINY_RUN, stages=[{"frames": 3, "steps": 2, "lr": 1e-3}], checkpoint_every=10)
   train.train(root / "run", dataset=dataset, num_devices=1, **run)
   return cli.export(root / "run", root / "export")
 

@@ -8,7 +8,7 @@ from skimage.transform import downscale_local_mean
 from eval.errors import InputError
 from eval.scene import load_scene, load_split
 from relight import data
-from train_standin import write_toy_dataset
+from relight_tiny import write_toy_dataset
 
 
 @pytest.fixture(scope="module")

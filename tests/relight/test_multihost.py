@@ -1,20 +1,20 @@
 """2 processes x 4 CPU devices (jax.distributed on 127.0.0.1) train the same
-run as 1 device: same losses and parameters, each host loading its own rows."""
+run as 1 device: same losses and parameters, each host loading its own rows.
+The real UNet and VAE at a tiny size, through the train CLI."""
 import json
 import os
 import socket
 import subprocess
 import sys
-from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 
-import train_standin
+import relight_tiny
 from relight import train
 
-train_standin.install()
+relight_tiny.share_compiled_programs()
 
 
 def free_port() -> int:
@@ -25,18 +25,18 @@ def free_port() -> int:
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-  return train_standin.write_toy_dataset(tmp_path_factory.mktemp("ds"), num_scenes=3, num_train=5, size=16)
+  return relight_tiny.write_toy_dataset(tmp_path_factory.mktemp("ds"), num_scenes=3, num_train=5, size=16)
 
 
 def test_two_processes_match_one_device(dataset, tmp_path):
-  ref = train.train(tmp_path / "one", dataset=dataset, num_devices=1, **train_standin.TINY_RUN)
+  ref = train.train(tmp_path / "one", dataset=dataset, num_devices=1, **relight_tiny.TINY_RUN)
   out = tmp_path / "multi"
   port = free_port()
   env = dict(os.environ, JAX_NUM_CPU_DEVICES="4")
   procs = [subprocess.Popen(
-      [sys.executable, str(Path(train_standin.__file__)), "--out", str(out),
+      [sys.executable, "-m", "relight.train", "--out", str(out),
        "--coordinator", f"127.0.0.1:{port}", "--num_processes", "2", "--process_id", str(i),
-       "--gin_bindings", *train_standin.gin_bindings(dataset)],
+       "--gin_bindings", *relight_tiny.gin_bindings(dataset)],
       env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
   errs = []
   for p in procs:
@@ -45,9 +45,9 @@ def test_two_processes_match_one_device(dataset, tmp_path):
   for p, err in zip(procs, errs):
     assert p.returncode == 0, err[-3000:]
   assert json.loads((out / "run.json").read_text())["mesh"] == {"data": 8, "fsdp": 1}  # one mesh over both hosts' 8 devices
-  np.testing.assert_allclose(train_standin.read_losses(out), train_standin.read_losses(tmp_path / "one"),
+  np.testing.assert_allclose(relight_tiny.read_losses(out), relight_tiny.read_losses(tmp_path / "one"),
                              rtol=2e-5)
-  got, record = train_standin.final_params(out, like=ref["state"])
+  got, record = relight_tiny.final_params(out, like=ref["state"])
   assert int(got["step"]) == 8 and record["stage"] == 2
   for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(jax.device_get(ref["state"]))):
     np.testing.assert_allclose(a, np.asarray(b), rtol=2e-5, atol=2e-6)

@@ -19,7 +19,7 @@ from datagen.config import DatasetConfig, SceneConfig, from_gin
 from eval.errors import InputError
 from eval.scene import load_scene, load_split
 from relight import data
-from train_standin import write_toy_dataset
+from relight_tiny import write_toy_dataset
 
 REPO = Path(__file__).resolve().parents[2]
 TRAIN_SET = REPO / "gin_configs" / "datagen" / "train_set.gin"

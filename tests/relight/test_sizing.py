@@ -9,17 +9,6 @@ from flax import nnx
 from relight import sizing, unet
 
 
-@pytest.fixture(autouse=True)
-def real_model_lib():
-  """Sizing must see the real model: other test modules install the trainer's stand-in
-  at import, and under xdist they can share this process."""
-  from relight import train
-  saved = train._MODEL_LIB  # noqa: SLF001
-  train.set_model_lib(None)  # model_lib() then loads relight.unet / vae / ...
-  yield
-  train.set_model_lib(saved)
-
-
 def brute_force_param_count(config):
   # Instantiate for real (tiny) and count array elements: no eval_shape involved.
   model = unet.MultiviewUNet(config, rngs=nnx.Rngs(0))

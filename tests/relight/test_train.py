@@ -1,23 +1,27 @@
-"""The trainer: sharded equals unsharded, restore on another mesh, stage
-transitions continue params and optimizer state, bf16 option."""
+"""The trainer on the real UNet and VAE at a tiny size: sharded equals unsharded,
+restore on another mesh, stage transitions continue params and optimizer state,
+the denoiser step trains classifier-free guidance, bf16 option."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import nnx
 
-import train_standin
+import relight_tiny
 from relight import data as data_lib
+from relight import losses
 from relight import mesh as mesh_lib
+from relight import schedule
 from relight import train
 
-train_standin.install()
-RUN = train_standin.TINY_RUN
+relight_tiny.share_compiled_programs()
+RUN = relight_tiny.TINY_RUN
 TOTAL = 2 + 3 + 3
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-  return train_standin.write_toy_dataset(tmp_path_factory.mktemp("ds"), num_scenes=3, num_train=5, size=16)
+  return relight_tiny.write_toy_dataset(tmp_path_factory.mktemp("ds"), num_scenes=3, num_train=5, size=16)
 
 
 @pytest.fixture(scope="module")
@@ -40,12 +44,12 @@ def test_eight_devices_match_one(dataset, one_device_run, tmp_path):
   r8 = train.train(out8, dataset=dataset, num_devices=8, **RUN)
   assert r1["step"] == r8["step"] == TOTAL
   assert r8["mesh"].devices.size == 8
-  l1, l8 = train_standin.read_losses(out1), train_standin.read_losses(out8)
+  l1, l8 = relight_tiny.read_losses(out1), relight_tiny.read_losses(out8)
   assert [s for s, _ in l1] == list(range(1, TOTAL + 1))
   np.testing.assert_allclose([v for _, v in l8], [v for _, v in l1], rtol=2e-5)
   tree_close(jax.device_get(r8["state"]), jax.device_get(r1["state"]))
   # The run really trained: the denoiser's parameters moved.
-  p0 = train.split_params(train.build_models(train_standin.UNetConfig(), train_standin.VAEConfig(), RUN["seed"])[0])[1]
+  p0 = train.split_params(train.build_models(RUN["unet_config"], RUN["vae_config"], RUN["seed"])[0])[1]
   assert max(np.abs(np.asarray(a) - np.asarray(b)).max()
              for a, b in zip(jax.tree.leaves(p0), jax.tree.leaves(r1["state"]["unet"]["params"]))) > 1e-4
 
@@ -55,12 +59,12 @@ def test_fsdp_matches_one_device(dataset, one_device_run, tmp_path):
   _, r1 = one_device_run
   import relight.mesh as m
   old = m.MIN_FSDP_SIZE
-  m.MIN_FSDP_SIZE = 16  # shard even the stand-in's small kernels
+  m.MIN_FSDP_SIZE = 16  # shard even the tiny model's small kernels
   try:
     r = train.train(tmp_path / "fsdp", dataset=dataset, num_devices=8, fsdp=4, **RUN)
   finally:
     m.MIN_FSDP_SIZE = old
-  kernel = r["state"]["unet"]["params"]["inp"]["kernel"]
+  kernel = r["state"]["unet"]["params"]["conv_in"]["kernel"]
   assert "fsdp" in tuple(kernel.sharding.spec)
   assert kernel.addressable_shards[0].data.size == kernel.size // 4
   tree_close(jax.device_get(r["state"]), jax.device_get(r1["state"]))
@@ -74,7 +78,7 @@ def test_restore_onto_a_smaller_mesh(dataset, one_device_run, tmp_path):
   assert first["step"] == 5
   second = train.train(out, dataset=dataset, num_devices=4, **RUN)
   assert second["step"] == TOTAL
-  leaf = second["state"]["unet"]["ema"]["out"]["kernel"]
+  leaf = second["state"]["unet"]["ema"]["conv_out"]["kernel"]
   assert len(leaf.sharding.device_set) == 4
   tree_close(jax.device_get(second["state"]), jax.device_get(r1["state"]))
 
@@ -97,8 +101,8 @@ def numpy_adam(params, grads, mu, nu, count, lr, clip, b1=0.9, b2=0.999, eps=1e-
 def test_stage_transition_continues_params_and_optimizer(dataset, tmp_path):
   # Stop at the end of denoiser stage 1 (step 5), then take the first stage-2 step.
   out = tmp_path / "stages"
-  train.train(out, dataset=dataset, num_devices=1, stop_at_step=5, **RUN)
-  before, record = train_standin.final_params(out, 5)
+  first = train.train(out, dataset=dataset, num_devices=1, stop_at_step=5, **RUN)
+  before, record = relight_tiny.final_params(out, 5, like=first["state"])
   assert record["stage"] == 1 and record["frames"] == 2
   after = train.train(out, dataset=dataset, num_devices=1, stop_at_step=6, **RUN)
   after = jax.device_get(after["state"])
@@ -107,8 +111,7 @@ def test_stage_transition_continues_params_and_optimizer(dataset, tmp_path):
   assert int(np.asarray(after["unet"]["opt"][1].count)) == 4  # continued, not reset
 
   # The reference: gradients of stage 2's first batch at the stage-1 params.
-  lib = train.model_lib()
-  unet, vae = train.build_models(train_standin.UNetConfig(), train_standin.VAEConfig(), RUN["seed"])
+  unet, vae = train.build_models(RUN["unet_config"], RUN["vae_config"], RUN["seed"])
   ugraph, _, urest = train.split_params(unet)
   vgraph, _, vrest = train.split_params(vae)
   it = data_lib.SceneBatchIterator(data_lib.dataset_scene_paths(dataset), global_batch=8, frames=4,
@@ -116,11 +119,17 @@ def test_stage_transition_continues_params_and_optimizer(dataset, tmp_path):
   it.restore(record["data"])
   batch = jax.tree.map(jnp.asarray, it.next_local())
   assert batch["inputs"].shape[1] == 4  # stage 2's N
-  fns = train.StepFns(ugraph, urest, vgraph, vrest, None, None, lib.NoiseSchedule(), 0.9, 0, 0.0, jnp.float32)
-  latent_batch = fns.encode(before["vae"]["ema"], batch, record["latent_scale"])
-  grads = jax.grad(lambda p: lib.diffusion_loss(nnx_merge(ugraph, p, urest), latent_batch,
-                                                train.step_rng(RUN["seed"], 5), lib.NoiseSchedule(),
-                                                drop_prob=RUN.get("drop_prob", 0.1))[0])(before["unet"]["params"])
+  fns = train.StepFns(ugraph, urest, vgraph, vrest, None, None, schedule.NoiseSchedule(), 0.9, 0, 0.0, jnp.float32)
+
+  @jax.jit  # one program: the real UNet op by op would compile each op
+  def reference_grads(unet_params, vae_params):
+    latent_batch = fns.encode(vae_params, batch, record["latent_scale"])
+    loss = lambda p: losses.diffusion_loss(nnx.merge(ugraph, p, urest), latent_batch,
+                                           train.step_rng(RUN["seed"], 5), fns.schedule,
+                                           drop_prob=RUN.get("drop_prob", 0.1))[0]
+    return jax.grad(loss)(unet_params)
+
+  grads = reference_grads(before["unet"]["params"], before["vae"]["ema"])
   treedef = jax.tree.structure(before["unet"]["params"])
   want = numpy_adam(jax.tree.leaves(before["unet"]["params"]), jax.tree.leaves(grads),
                     jax.tree.leaves(adam["mu"]), jax.tree.leaves(adam["nu"]), 3,
@@ -130,13 +139,40 @@ def test_stage_transition_continues_params_and_optimizer(dataset, tmp_path):
   tree_close(after["vae"], before["vae"], rtol=0, atol=0)
 
 
-def nnx_merge(graph, params, rest):
-  from flax import nnx
-  return nnx.merge(graph, params, rest)
+def test_denoiser_step_trains_guidance_by_masking_the_reference(dataset, one_device_run):
+  # CFG training: a scene whose reference is dropped sees nothing of the reference view
+  # (the UNet masks its keys), so the step's loss and update, carried by the other views,
+  # stay the same when the reference's input and target images change. Kept, they change.
+  _, r1 = one_device_run
+  state = jax.device_get(r1["state"])
+  unet, vae = train.build_models(RUN["unet_config"], RUN["vae_config"], RUN["seed"])
+  (ugraph, _, urest), (vgraph, _, vrest) = train.split_params(unet), train.split_params(vae)
+  tx = train.optimizer(1.0)
+  it = data_lib.SceneBatchIterator(data_lib.dataset_scene_paths(dataset), global_batch=2, frames=4,
+                                   image_size=16, seed=RUN["seed"])
+  batch = jax.tree.map(jnp.asarray, it.next_local())
+  flipped = dict(batch, inputs=batch["inputs"].at[:, 0].multiply(-1), targets=batch["targets"].at[:, 0].multiply(-1))
+
+  @jax.jit  # drop_prob traced: one program for both settings
+  def step(batch, drop_prob):
+    fns = train.StepFns(ugraph, urest, vgraph, vrest, tx, tx, schedule.NoiseSchedule(), RUN["ema_decay"],
+                        0.0, drop_prob, jnp.float32)
+    new, metrics = fns.denoiser_step(state, batch, train.step_rng(0, 7), jnp.float32(1e-3),
+                                     jnp.float32(r1["latent_scale"]))
+    return metrics["loss"], new["unet"]["params"]
+
+  for drop_prob, same in ((1.0, True), (0.0, False)):
+    loss, params = step(batch, drop_prob)
+    loss_flipped, params_flipped = step(flipped, drop_prob)
+    if same:
+      np.testing.assert_allclose(float(loss_flipped), float(loss), rtol=1e-5)
+      tree_close(params_flipped, params)
+    else:  # the reference is seen: the test can fail
+      assert abs(float(loss_flipped) - float(loss)) > 1e-4 * float(loss), (float(loss), float(loss_flipped))
 
 
 def test_bf16_compute_trains_finite(dataset, tmp_path):
   r = train.train(tmp_path / "bf16", dataset=dataset, num_devices=2, compute_dtype="bfloat16", **RUN)
   assert np.isfinite(r["loss"])
   assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(jax.device_get(r["state"])))
-  assert r["state"]["unet"]["params"]["inp"]["kernel"].dtype == jnp.float32  # master weights f32
+  assert r["state"]["unet"]["params"]["conv_in"]["kernel"].dtype == jnp.float32  # master weights f32

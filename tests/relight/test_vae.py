@@ -98,17 +98,7 @@ def test_vae_loss_decreases_and_gradients_are_finite(images):
   assert set(stats) == {"loss", "l1", "kl"}
 
 
-@pytest.fixture()
-def real_model_lib():
-  """The trainer's step functions must see the real VAE (other modules may have installed a stand-in)."""
-  from relight import train
-  saved = train._MODEL_LIB  # noqa: SLF001
-  train.set_model_lib(None)
-  yield
-  train.set_model_lib(saved)
-
-
-def test_vae_stage_lpips_term_is_evals_lpips(vae, images, real_model_lib):
+def test_vae_stage_lpips_term_is_evals_lpips(vae, images):
   # The trainer's VAE step with the optional LPIPS term: its "lpips" statistic is eval's
   # LPIPS (public, chunked entry point) of the step's own reconstruction, and the loss is
   # L1 + kl_weight * KL + weight * LPIPS. Gradients flow through the frozen AlexNet.
@@ -139,7 +129,7 @@ def test_vae_stage_lpips_term_is_evals_lpips(vae, images, real_model_lib):
   np.testing.assert_allclose(float(plain_stats["loss"]), l1 + kl_weight * kl, rtol=1e-4)
 
 
-def test_vae_lpips_needs_large_enough_images(tmp_path, real_model_lib):
+def test_vae_lpips_needs_large_enough_images(tmp_path):
   from relight import train
   with pytest.raises(ValueError, match="image_size >= 16"):
     train.train(tmp_path / "run", dataset=str(tmp_path), stages=[], vae_stage={"steps": 1},
