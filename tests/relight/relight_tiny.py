@@ -1,0 +1,134 @@
+"""The relight trainer's tests at a tiny size: the real UNet and VAE, small.
+
+TINY_UNET and TINY_VAE are relight.unet's and relight.vae's own modules at a few
+thousand parameters (16 px images -> 8 x 8 latents; attention dense, the simplest
+program to compile). TINY_RUN is a whole staged run on them: the VAE, the latent
+scale, and two denoiser stages. gin_bindings() hands the same run to the train CLI,
+so a subprocess compiles the programs an in-process run does, and
+share_compiled_programs() lets the runs of one pytest session reuse them.
+
+`python tests/relight/relight_tiny.py ARGS` is `python -m relight.train ARGS` with
+RELIGHT_TEST_BATCH_DELAY seconds of sleep before each batch (so a test can signal a
+run mid-stage); the model is the one the bindings select, nothing is swapped in.
+"""
+import csv
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from relight.unet import UNetConfig
+from relight.vae import VAEConfig
+
+# Two levels each: the VAE downsamples by 2 and the UNet by 2 again (8 x 8 latents).
+TINY_UNET_ARGS = dict(channels=(16, 32), attention_levels=(True, True), head_dim=16, norm_groups=8,
+                      context_dim=16, attention_impl="xla")
+TINY_VAE_ARGS = dict(channels=(8, 8), norm_groups=8, mid_attention=False)
+TINY_UNET = UNetConfig(**TINY_UNET_ARGS)
+TINY_VAE = VAEConfig(**TINY_VAE_ARGS)
+
+# The trainer tests' run: VAE 2 steps, then N=2 for 3 steps, then N=4 for 3 steps.
+TINY_RUN = dict(stages=[{"frames": 2, "steps": 3, "lr": 3e-3}, {"frames": 4, "steps": 3, "lr": 3e-3}],
+                vae_stage={"steps": 2, "lr": 3e-3, "frames": 2}, batch_size=8, image_size=16,
+                ema_decay=0.9, checkpoint_every=2, progress=False, seed=3,
+                unet_config=TINY_UNET, vae_config=TINY_VAE)
+# The model configs as the train CLI gets them: (gin name, fields, the config they build).
+CONFIG_BINDINGS = {"unet_config": ("UNetConfig", TINY_UNET_ARGS, TINY_UNET),
+                   "vae_config": ("VAEConfig", TINY_VAE_ARGS, TINY_VAE)}
+
+
+def share_compiled_programs():
+  """A persistent compilation cache for this process and the runs it starts (they
+  inherit the environment): every run of the same tiny model compiles it once."""
+  if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="relight-train-jit-")
+  os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+  jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
+def gin_bindings(dataset, **overrides):
+  """TINY_RUN (with overrides) as gin bindings for the train CLI; the model configs
+  as @UNetConfig() / @VAEConfig() with their fields bound."""
+  run = dict(TINY_RUN, **overrides)
+  bindings = [f"train.dataset = {str(dataset)!r}"]
+  for key, value in run.items():
+    if key not in CONFIG_BINDINGS:
+      bindings.append(f"train.{key} = {value!r}")
+      continue
+    name, args, config = CONFIG_BINDINGS[key]
+    if value != config:
+      raise ValueError(f"gin_bindings: {key} must be the tiny config, got {value}")
+    bindings.append(f"train.{key} = @{name}()")
+    bindings += [f"{name}.{field} = {arg!r}" for field, arg in args.items()]
+  return bindings
+
+
+def write_toy_dataset(root, *, num_scenes=3, num_train=6, size=32):
+  """A datagen-format dataset of toy spheres with real relit_gt targets.
+
+  Each scene's frame k is lit by light k (eval.toy_scene); its relit_gt image is
+  the same view shaded under the reference frame's light (light 0).
+  """
+  from eval import imageio
+  from eval.scene import load_scene, save_scene
+  from eval.toy_scene import shade_sphere, write_toy_scene
+
+  root = Path(root)
+  entries = []
+  for i in range(num_scenes):
+    rel = f"scenes/toy_{i:03d}"
+    scene = write_toy_scene(root / rel, num_train=num_train, num_test=1, size=size, seed=i)
+    ref_light = int(scene.reference.illumination.split("_")[1])
+    for frame in scene.frames_in("train"):
+      rgb, _ = shade_sphere(frame.camera_to_world, frame.intrinsics, ref_light)
+      name = f"relit_gt/{frame.name}.png"
+      imageio.write_image(root / rel / name, rgb, color_space="linear")
+      frame.extra_images["relit_gt"] = name
+    save_scene(scene)
+    load_scene(root / rel)
+    entries.append({"path": rel, "object": "toy_sphere", "mirror": False, "num_train": num_train,
+                    "image_sets": ["relit_gt"], "resolution": size})
+  (root / "manifest.json").write_text(json.dumps({"format": "mvrelight-dataset", "version": 1,
+                                                  "scenes": entries}))
+  return root
+
+
+def read_losses(run_dir):
+  with open(f"{run_dir}/loss.csv") as f:
+    return [(int(r["step"]), float(r["loss"])) for r in csv.DictReader(f)]
+
+
+def final_params(run_dir, step=None, like=None):
+  """Numpy params/EMA/opt of a run's checkpoint; `like` (a state of the same
+  structure) gives a one-device target, needed when other processes saved it."""
+  import orbax.checkpoint as ocp
+  mngr = ocp.CheckpointManager(f"{run_dir}/checkpoints")
+  step = mngr.latest_step() if step is None else step
+  target = None
+  if like is not None:
+    one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=one), like)
+  out = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target),
+                                                   record=ocp.args.JsonRestore()))
+  mngr.close()
+  return jax.tree.map(np.asarray, out["state"]), out["record"]
+
+
+def run_cli(argv=None):
+  """The train CLI, each batch RELIGHT_TEST_BATCH_DELAY seconds late."""
+  from relight import data, train
+  delay = float(os.environ.get("RELIGHT_TEST_BATCH_DELAY", "0"))
+  if delay:  # slows steps so a test can signal the run mid-stage
+    next_local = data.SceneBatchIterator.next_local
+    data.SceneBatchIterator.next_local = lambda self: (time.sleep(delay), next_local(self))[1]
+  return train.main(argv)
+
+
+if __name__ == "__main__":
+  sys.exit(run_cli())
