@@ -16,7 +16,6 @@ import json
 import os
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import jax
@@ -25,16 +24,19 @@ import numpy as np
 from relight.unet import UNetConfig
 from relight.vae import VAEConfig
 
-# Two levels each: the VAE downsamples by 2 and the UNet by 2 again (8 x 8 latents).
-TINY_UNET_ARGS = dict(channels=(16, 32), attention_levels=(True, True), head_dim=16, norm_groups=8,
+# The VAE downsamples by 2 (8 x 8 latents); the UNet has one level (every block kind, no
+# resampling): a second level made the denoiser step's compile ten times longer (~90 s on
+# 2 loaded cores against ~9 s), and the trainer tests compile it on several meshes.
+TINY_UNET_ARGS = dict(channels=(16,), attention_levels=(True,), head_dim=16, norm_groups=8,
                       context_dim=16, attention_impl="xla")
 TINY_VAE_ARGS = dict(channels=(8, 8), norm_groups=8, mid_attention=False)
 TINY_UNET = UNetConfig(**TINY_UNET_ARGS)
 TINY_VAE = VAEConfig(**TINY_VAE_ARGS)
 
 # The trainer tests' run: VAE 2 steps, then N=2 for 3 steps, then N=4 for 3 steps.
-TINY_RUN = dict(stages=[{"frames": 2, "steps": 3, "lr": 3e-3}, {"frames": 4, "steps": 3, "lr": 3e-3}],
-                vae_stage={"steps": 2, "lr": 3e-3, "frames": 2}, batch_size=8, image_size=16,
+TINY_LR = 3e-3  # every stage's
+TINY_RUN = dict(stages=[{"frames": 2, "steps": 3, "lr": TINY_LR}, {"frames": 4, "steps": 3, "lr": TINY_LR}],
+                vae_stage={"steps": 2, "lr": TINY_LR, "frames": 2}, batch_size=8, image_size=16,
                 ema_decay=0.9, checkpoint_every=2, progress=False, seed=3,
                 unet_config=TINY_UNET, vae_config=TINY_VAE)
 # The model configs as the train CLI gets them: (gin name, fields, the config they build).
@@ -43,10 +45,17 @@ CONFIG_BINDINGS = {"unet_config": ("UNetConfig", TINY_UNET_ARGS, TINY_UNET),
 
 
 def share_compiled_programs():
-  """A persistent compilation cache for this process and the runs it starts (they
-  inherit the environment): every run of the same tiny model compiles it once."""
+  """A persistent compilation cache for this pytest run: its processes (xdist workers
+  share the run's id) and the runs they start (they inherit the environment), so every
+  run of the same tiny model on the same mesh compiles it once."""
   if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="relight-train-jit-")
+    run_id = os.environ.get("PYTEST_XDIST_TESTRUNUID")
+    if run_id:
+      path = os.path.join(tempfile.gettempdir(), f"relight-train-jit-{run_id}")
+      os.makedirs(path, exist_ok=True)
+    else:
+      path = tempfile.mkdtemp(prefix="relight-train-jit-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = path
   os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
   jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
@@ -120,15 +129,51 @@ def final_params(run_dir, step=None, like=None):
   return jax.tree.map(np.asarray, out["state"]), out["record"]
 
 
+def assert_trained_alike(got, want, *, lr, steps, rtol=1e-4, outlier_fraction=1e-3):
+  """Train states of two runs of the same training that sum in another order (another
+  mesh, several hosts) agree, but for rare elements.
+
+  Adam moves each parameter by about lr per step whatever its gradient's size, so where a
+  gradient is a rounding-level zero the two runs may step it differently: parameters and
+  EMA differ by up to a few percent of lr (atol: 3% of lr) and an element may end up to
+  lr * steps away. Adam's moments (mu, nu) agree within 0.1% of the largest entry of that
+  moment over the model (a bias ahead of a GroupNorm has a zero gradient: its moments are
+  rounding noise). Elements beyond those tolerances must be rare (outlier_fraction of all);
+  the steps and Adam's counts are equal.
+  """
+  assert int(got["step"]) == int(want["step"])
+  field = lambda s, name: s[name] if isinstance(s, dict) else getattr(s, name)
+  total = outliers = 0
+
+  def compare(la, lb, atol, bound=None):
+    nonlocal total, outliers
+    assert len(la) == len(lb) > 0
+    for a, b in zip(la, lb):
+      a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+      assert a.shape == b.shape
+      diff = np.abs(a - b)
+      assert bound is None or np.all(diff <= bound), f"an entry {diff.max():.3g} apart (> lr * steps)"
+      total += a.size
+      outliers += int(np.sum(diff > atol + rtol * np.abs(b)))
+
+  for part in ("vae", "unet"):
+    for key in ("params", "ema"):
+      compare(jax.tree.leaves(got[part][key]), jax.tree.leaves(want[part][key]), 0.03 * lr, lr * steps)
+    adam_got, adam_want = got[part]["opt"][-1], want[part]["opt"][-1]  # train.optimizer: (clip, adam)
+    assert int(field(adam_got, "count")) == int(field(adam_want, "count"))
+    for moment in ("mu", "nu"):
+      la, lb = jax.tree.leaves(field(adam_got, moment)), jax.tree.leaves(field(adam_want, moment))
+      compare(la, lb, 1e-3 * max(float(np.abs(np.asarray(b)).max()) for b in lb))
+  assert outliers <= outlier_fraction * total, f"{outliers} of {total} entries differ beyond tolerance"
+
+
 def run_cli(argv=None):
-  """The train CLI, each batch RELIGHT_TEST_BATCH_DELAY seconds late."""
+  """The train CLI, each batch RELIGHT_TEST_BATCH_DELAY seconds late (tests/common/late_batches)."""
+  import late_batches
   from relight import data, train
-  delay = float(os.environ.get("RELIGHT_TEST_BATCH_DELAY", "0"))
-  if delay:  # slows steps so a test can signal the run mid-stage
-    next_local = data.SceneBatchIterator.next_local
-    data.SceneBatchIterator.next_local = lambda self: (time.sleep(delay), next_local(self))[1]
-  return train.main(argv)
+  return late_batches.run(train.main, data.SceneBatchIterator, "next_local", "RELIGHT_TEST_BATCH_DELAY", argv)
 
 
 if __name__ == "__main__":
+  sys.path.append(str(Path(__file__).resolve().parents[1] / "common"))  # late_batches, as conftest does
   sys.exit(run_cli())

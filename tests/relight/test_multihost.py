@@ -28,15 +28,22 @@ def dataset(tmp_path_factory):
   return relight_tiny.write_toy_dataset(tmp_path_factory.mktemp("ds"), num_scenes=3, num_train=5, size=16)
 
 
+# The VAE stage and one denoiser stage (stage transitions are the single-process tests'):
+# three programs to compile, on the 1-device mesh (shared with test_train's runs) and on
+# the two processes' mesh, which process 0 compiles and hands to process 1.
+RUN = dict(relight_tiny.TINY_RUN, stages=relight_tiny.TINY_RUN["stages"][:1])
+STEPS = RUN["vae_stage"]["steps"] + RUN["stages"][0]["steps"]
+
+
 def test_two_processes_match_one_device(dataset, tmp_path):
-  ref = train.train(tmp_path / "one", dataset=dataset, num_devices=1, **relight_tiny.TINY_RUN)
+  ref = train.train(tmp_path / "one", dataset=dataset, num_devices=1, **RUN)
   out = tmp_path / "multi"
   port = free_port()
-  env = dict(os.environ, JAX_NUM_CPU_DEVICES="4")
+  env = dict(os.environ, JAX_NUM_CPU_DEVICES="4", JAX_SHARE_BINARY_BETWEEN_HOSTS="true")
   procs = [subprocess.Popen(
       [sys.executable, "-m", "relight.train", "--out", str(out),
        "--coordinator", f"127.0.0.1:{port}", "--num_processes", "2", "--process_id", str(i),
-       "--gin_bindings", *relight_tiny.gin_bindings(dataset)],
+       "--gin_bindings", *relight_tiny.gin_bindings(dataset, stages=RUN["stages"])],
       env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
   errs = []
   for p in procs:
@@ -48,6 +55,5 @@ def test_two_processes_match_one_device(dataset, tmp_path):
   np.testing.assert_allclose(relight_tiny.read_losses(out), relight_tiny.read_losses(tmp_path / "one"),
                              rtol=2e-5)
   got, record = relight_tiny.final_params(out, like=ref["state"])
-  assert int(got["step"]) == 8 and record["stage"] == 2
-  for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(jax.device_get(ref["state"]))):
-    np.testing.assert_allclose(a, np.asarray(b), rtol=2e-5, atol=2e-6)
+  assert int(got["step"]) == STEPS and record["stage"] == 1
+  relight_tiny.assert_trained_alike(got, jax.device_get(ref["state"]), lr=relight_tiny.TINY_LR, steps=STEPS)

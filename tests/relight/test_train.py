@@ -10,13 +10,18 @@ from flax import nnx
 import relight_tiny
 from relight import data as data_lib
 from relight import losses
-from relight import mesh as mesh_lib
 from relight import schedule
 from relight import train
 
 relight_tiny.share_compiled_programs()
 RUN = relight_tiny.TINY_RUN
 TOTAL = 2 + 3 + 3
+
+
+def trained_alike(got, want):
+  """Two meshes' runs of RUN (relight_tiny.assert_trained_alike)."""
+  relight_tiny.assert_trained_alike(jax.device_get(got), jax.device_get(want), lr=relight_tiny.TINY_LR,
+                                    steps=TOTAL)
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +52,7 @@ def test_eight_devices_match_one(dataset, one_device_run, tmp_path):
   l1, l8 = relight_tiny.read_losses(out1), relight_tiny.read_losses(out8)
   assert [s for s, _ in l1] == list(range(1, TOTAL + 1))
   np.testing.assert_allclose([v for _, v in l8], [v for _, v in l1], rtol=2e-5)
-  tree_close(jax.device_get(r8["state"]), jax.device_get(r1["state"]))
+  trained_alike(r8["state"], r1["state"])
   # The run really trained: the denoiser's parameters moved.
   p0 = train.split_params(train.build_models(RUN["unet_config"], RUN["vae_config"], RUN["seed"])[0])[1]
   assert max(np.abs(np.asarray(a) - np.asarray(b)).max()
@@ -67,7 +72,7 @@ def test_fsdp_matches_one_device(dataset, one_device_run, tmp_path):
   kernel = r["state"]["unet"]["params"]["conv_in"]["kernel"]
   assert "fsdp" in tuple(kernel.sharding.spec)
   assert kernel.addressable_shards[0].data.size == kernel.size // 4
-  tree_close(jax.device_get(r["state"]), jax.device_get(r1["state"]))
+  trained_alike(r["state"], r1["state"])
 
 
 def test_restore_onto_a_smaller_mesh(dataset, one_device_run, tmp_path):
@@ -80,7 +85,7 @@ def test_restore_onto_a_smaller_mesh(dataset, one_device_run, tmp_path):
   assert second["step"] == TOTAL
   leaf = second["state"]["unet"]["ema"]["conv_out"]["kernel"]
   assert len(leaf.sharding.device_set) == 4
-  tree_close(jax.device_get(second["state"]), jax.device_get(r1["state"]))
+  trained_alike(second["state"], r1["state"])
 
 
 def numpy_adam(params, grads, mu, nu, count, lr, clip, b1=0.9, b2=0.999, eps=1e-8):
@@ -106,8 +111,8 @@ def test_stage_transition_continues_params_and_optimizer(dataset, tmp_path):
   assert record["stage"] == 1 and record["frames"] == 2
   after = train.train(out, dataset=dataset, num_devices=1, stop_at_step=6, **RUN)
   after = jax.device_get(after["state"])
-  adam = before["unet"]["opt"][1]  # (clip state, adam state)
-  assert int(adam["count"]) == 3  # three denoiser steps so far
+  adam = before["unet"]["opt"][1]  # (clip state, adam state), restored as `first`'s structure
+  assert int(adam.count) == 3  # three denoiser steps so far
   assert int(np.asarray(after["unet"]["opt"][1].count)) == 4  # continued, not reset
 
   # The reference: gradients of stage 2's first batch at the stage-1 params.
@@ -132,7 +137,7 @@ def test_stage_transition_continues_params_and_optimizer(dataset, tmp_path):
   grads = reference_grads(before["unet"]["params"], before["vae"]["ema"])
   treedef = jax.tree.structure(before["unet"]["params"])
   want = numpy_adam(jax.tree.leaves(before["unet"]["params"]), jax.tree.leaves(grads),
-                    jax.tree.leaves(adam["mu"]), jax.tree.leaves(adam["nu"]), 3,
+                    jax.tree.leaves(adam.mu), jax.tree.leaves(adam.nu), 3,
                     RUN["stages"][1]["lr"], 1.0)
   tree_close(after["unet"]["params"], jax.tree.unflatten(treedef, want), rtol=1e-4, atol=1e-6)
   # The VAE is frozen in denoiser stages.
@@ -166,9 +171,11 @@ def test_denoiser_step_trains_guidance_by_masking_the_reference(dataset, one_dev
     loss_flipped, params_flipped = step(flipped, drop_prob)
     if same:
       np.testing.assert_allclose(float(loss_flipped), float(loss), rtol=1e-5)
-      tree_close(params_flipped, params)
-    else:  # the reference is seen: the test can fail
-      assert abs(float(loss_flipped) - float(loss)) > 1e-4 * float(loss), (float(loss), float(loss_flipped))
+      tree_close(params_flipped, params, rtol=2e-5, atol=2e-6)
+    else:  # the reference is seen: the same checks fail, the parameters' by far
+      assert abs(float(loss_flipped) - float(loss)) > 1e-5 * float(loss), (float(loss), float(loss_flipped))
+      moved = max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(params_flipped)))
+      assert moved > 50 * 2e-6, moved
 
 
 def test_bf16_compute_trains_finite(dataset, tmp_path):

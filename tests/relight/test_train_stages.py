@@ -6,13 +6,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import relight_tiny
 from relight import losses, schedule, train
-from relight.unet import UNetConfig
-from relight.vae import VAEConfig
 
-UNET = UNetConfig(channels=(16, 16), attention_levels=(False, True), head_dim=16, norm_groups=8,
-                  context_dim=16, attention_impl="xla")
-VAE = VAEConfig(channels=(8, 8), norm_groups=8, mid_attention=False)
+UNET, VAE = relight_tiny.TINY_UNET, relight_tiny.TINY_VAE
 
 
 @pytest.fixture(scope="module")
