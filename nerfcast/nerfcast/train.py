@@ -9,7 +9,8 @@ optimizer state are replicated (nerfcast.sharding); one jitted step takes the
 state with in/out NamedShardings and donates it. The step's rng is
 fold_in(seed, step) and the data order a pure function of (seed, step)
 (nerfcast.data), so a run is reproducible and a resumed run identical to an
-uninterrupted one.
+uninterrupted one. SIGTERM (eval.stop) writes a checkpoint after the step under way
+and exits 0; after kill -9 the next start resumes from the latest checkpoint.
 
 A run folder holds:
   config.gin          the resolved (operative) gin config, and config_all.gin: every binding parsed
@@ -48,6 +49,7 @@ from eval.atomic import atomic_path, atomic_write_text
 from eval import metrics as eval_metrics
 from eval import gin_files
 from eval.errors import InputError, run_cli
+from eval.stop import StopFlag
 from nerfcast import data as data_lib
 from nerfcast import losses as losses_lib
 from nerfcast import model as model_lib
@@ -396,8 +398,14 @@ def check_resume_config(run_dir: Path, info: dict) -> None:
 def train(scene_dir, run_dir, *, image_set: str | None = None, progress: bool = True) -> dict:
   """A full run from the parsed gin config; resumes from run_dir's checkpoints if present.
 
-  Returns the final test metrics (empty without test frames).
+  Returns the final test metrics (empty without test frames, or when a SIGTERM stopped
+  the run: it then writes a checkpoint after the step under way and returns).
   """
+  with StopFlag() as stop:
+    return _train(scene_dir, run_dir, image_set, progress, stop)
+
+
+def _train(scene_dir, run_dir, image_set, progress, stop: StopFlag) -> dict:
   run_dir = Path(run_dir)
   configs = configs_from_gin(image_set)
   data_config = configs["data"]
@@ -442,8 +450,23 @@ def train(scene_dir, run_dir, *, image_set: str | None = None, progress: bool = 
 
   bar = tqdm(total=config.max_steps, initial=trainer.step, desc="train", disable=not progress,
              dynamic_ncols=True, mininterval=1.0)
+  stopped = _train_loop(trainer, config, bar, record, last, wall_start, eval_views, stop)
+  bar.close()
+  if stopped:  # SIGTERM: checkpointed; the next start resumes from it (no final eval)
+    trainer.clocks["wall_seconds"] = time.perf_counter() - wall_start
+    trainer.save()
+    log.info("SIGTERM: wrote checkpoint at step %d; exiting", trainer.step)
+    return {}
+  final_metrics = record(final=True)
+  trainer.save()
+  if final_metrics:
+    log.info("final test metrics at step %d: %s", trainer.step, final_metrics)
+  return final_metrics
+
+
+def _train_loop(trainer, config, bar, record, last, wall_start, eval_views, stop) -> bool:
+  """Steps until max_steps, the clock budget or a SIGTERM (then True); `last` is updated in place."""
   rays_per_s = 0.0
-  final_metrics = {}
   while trainer.step < config.max_steps:
     if config.max_train_seconds is not None and trainer.clocks["train_seconds"] >= config.max_train_seconds:
       log.info("training clock budget of %.0f s reached at step %d", config.max_train_seconds, trainer.step)
@@ -452,7 +475,7 @@ def train(scene_dir, run_dir, *, image_set: str | None = None, progress: bool = 
     stats = trainer.train_step()
     if trainer.step % config.log_every == 0 or trainer.step == config.max_steps:
       stats = jax.device_get(stats)
-      last = {"train_loss": float(stats["loss"]), "train_psnr": float(stats["train_psnr"])}
+      last.update(train_loss=float(stats["loss"]), train_psnr=float(stats["train_psnr"]))
       if not np.isfinite(last["train_loss"]):
         raise FloatingPointError(f"loss is {last['train_loss']} at step {trainer.step}")
     else:
@@ -469,12 +492,9 @@ def train(scene_dir, run_dir, *, image_set: str | None = None, progress: bool = 
     if config.checkpoint_every and trainer.step % config.checkpoint_every == 0:
       trainer.clocks["wall_seconds"] = time.perf_counter() - wall_start
       trainer.save()
-  bar.close()
-  final_metrics = record(final=True)
-  trainer.save()
-  if final_metrics:
-    log.info("final test metrics at step %d: %s", trainer.step, final_metrics)
-  return final_metrics
+    if stop.agreed():
+      return True
+  return False
 
 
 def main(argv=None) -> int:

@@ -16,7 +16,7 @@ uninterrupted run drew.
 
 Checkpoints (orbax, async) hold params, optimizer state and EMA of both
 models, the step, and a record with the stage index, the data-iterator state
-and the latent scale. SIGTERM writes a checkpoint and exits 0; after kill -9
+and the latent scale. SIGTERM (eval.stop) writes a checkpoint and exits 0; after kill -9
 the next start resumes from the latest complete checkpoint and continues
 identically. Restoring re-lays arrays out on the current mesh (8 -> 4 devices).
 
@@ -31,7 +31,6 @@ import dataclasses
 import functools
 import json
 import math
-import signal
 import sys
 import time
 from pathlib import Path
@@ -43,6 +42,7 @@ import numpy as np
 import optax
 from flax import nnx
 
+from eval.stop import StopFlag
 from relight import checkpoint as ckpt_lib
 from relight import conditioning
 from relight import data as data_lib
@@ -267,32 +267,6 @@ def measure_latent_scale(fns: StepFns, vae_params, batches) -> float:
 
 
 # ----------------------------------------------------------------------------- run
-
-
-class _StopFlag:
-  """Set by SIGTERM; the loop checks it between steps."""
-
-  def __init__(self):
-    self.requested = False
-    self._previous = None
-
-  def install(self):
-    self._previous = signal.signal(signal.SIGTERM, self._handle)
-
-  def _handle(self, signum, frame):
-    self.requested = True
-
-  def uninstall(self):
-    if self._previous is not None:
-      signal.signal(signal.SIGTERM, self._previous)
-
-  def agreed(self) -> bool:
-    """True on every host if any host was asked to stop."""
-    if jax.process_count() == 1:
-      return self.requested
-    from jax.experimental import multihost_utils
-    flags = multihost_utils.process_allgather(np.array([self.requested], np.int32))
-    return bool(np.any(flags))
 
 
 class CsvLog:
@@ -524,7 +498,7 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
     start = 0
   latent_scale = record.get("latent_scale")
 
-  stop = _StopFlag()
+  stop = StopFlag()
   stop.install()
   log = LossLog(out / "loss.csv", start)
   train_seconds = log.train_seconds()

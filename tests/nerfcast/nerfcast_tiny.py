@@ -3,8 +3,14 @@
 Compiling the model's forward + double backward costs most of these tests'
 time, so each (config, compute dtype) is built and jitted once per process;
 both test files carry the same xdist group so they share one worker.
+
+`python tests/nerfcast/nerfcast_tiny.py ARGS` is `python -m nerfcast.train ARGS` with
+NERFCAST_TEST_BATCH_DELAY seconds of sleep before each batch (so a test can signal a
+run mid-way); the model is the one the gin config selects, nothing is swapped in.
 """
 import functools
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -85,3 +91,15 @@ def eval_forward(cfg):
 def all_finite(tree):
   return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(tree)
              if jnp.issubdtype(jnp.asarray(x).dtype, jnp.inexact))
+
+
+def run_cli(argv=None):
+  """The nerfcast.train CLI, each batch NERFCAST_TEST_BATCH_DELAY seconds late (tests/common/late_batches)."""
+  import late_batches
+  from nerfcast import data, train
+  return late_batches.run(train.main, data.RayBatches, "__next__", "NERFCAST_TEST_BATCH_DELAY", argv)
+
+
+if __name__ == "__main__":
+  sys.path.append(str(Path(__file__).resolve().parents[1] / "common"))  # late_batches, as conftest does
+  sys.exit(run_cli())

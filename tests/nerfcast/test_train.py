@@ -1,7 +1,11 @@
-"""Trainer: 1-device vs 8-device parity, kill -9 resume, gin errors, run outputs."""
+"""Trainer: 1-device vs 8-device parity, kill -9 and SIGTERM resume (also on another
+device count), gin errors, run outputs."""
 import csv
 import dataclasses
+import json
 import os
+import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -112,7 +116,7 @@ def test_bad_scene_gives_input_error(tmp_path, capsys):
   assert "scene.json" in capsys.readouterr().err
 
 
-# ------------------------------------------------------------------- kill -9 and resume
+# ------------------------------------------------------------------- kill -9, SIGTERM and resume
 
 
 
@@ -145,26 +149,27 @@ def _restore_raw(run, step):
   return r["state"], r["meta"]
 
 
-@pytest.mark.slow
-def test_resume_after_kill_9_continues_identically(toy, tmp_path):
-  steps = 20
-  straight = tmp_path / "straight"
-  subprocess.run(_train_cmd(toy, straight, steps), check=True, env=_env(tmp_path / "jax_cache"), capture_output=True, timeout=600)
+STEPS = 20
+RUNNER = str(HERE / "nerfcast_tiny.py")  # the train CLI, batches optionally delayed
 
-  killed = tmp_path / "killed"
-  proc = subprocess.Popen(_train_cmd(toy, killed, steps), env=_env(tmp_path / "jax_cache"), stdout=subprocess.DEVNULL,
-                          stderr=subprocess.DEVNULL)
-  deadline = time.time() + 600
-  while not _finished_steps(killed) and time.time() < deadline and proc.poll() is None:
-    time.sleep(0.01)
-  proc.send_signal(signal.SIGKILL)
-  proc.wait()
-  at_kill = _finished_steps(killed)
-  assert at_kill and at_kill[-1] < steps, f"kill came too late to test resuming (checkpoints {at_kill})"
-  subprocess.run(_train_cmd(toy, killed, steps), check=True, env=_env(tmp_path / "jax_cache"), capture_output=True, timeout=600)
 
+@pytest.fixture(scope="module")
+def jax_cache(tmp_path_factory):
+  """One persistent compilation cache for the module's runs: they compile the same step."""
+  return tmp_path_factory.mktemp("jax_cache")
+
+
+@pytest.fixture(scope="module")
+def straight(toy, jax_cache, tmp_path_factory):
+  """An uninterrupted run of STEPS steps on 2 devices (the reference of the resume tests)."""
+  run = tmp_path_factory.mktemp("straight") / "run"
+  subprocess.run(_train_cmd(toy, run, STEPS), check=True, env=_env(jax_cache), capture_output=True, timeout=600)
+  return run
+
+
+def _assert_same_run(straight, resumed, steps):
   state_a, meta_a = _restore_raw(straight, steps)
-  state_b, meta_b = _restore_raw(killed, steps)
+  state_b, meta_b = _restore_raw(resumed, steps)
   assert meta_a["step"] == meta_b["step"] == steps
   assert meta_a["data"] == meta_b["data"]
   leaves_a, leaves_b = jax.tree.leaves(state_a), jax.tree.leaves(state_b)
@@ -172,10 +177,64 @@ def test_resume_after_kill_9_continues_identically(toy, tmp_path):
   for a, b in zip(leaves_a, leaves_b):
     np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-6, atol=1e-7)
   # The logged final loss matches too, and the metrics log has one row per eval (no duplicate rows).
-  rows_a = list(csv.DictReader(open(straight / "metrics.csv")))
-  rows_b = list(csv.DictReader(open(killed / "metrics.csv")))
+  rows_a = list(csv.DictReader(open(Path(straight) / "metrics.csv")))
+  rows_b = list(csv.DictReader(open(Path(resumed) / "metrics.csv")))
   assert [r["step"] for r in rows_a] == [r["step"] for r in rows_b] == [str(steps)]
   np.testing.assert_allclose(float(rows_b[-1]["train_loss"]), float(rows_a[-1]["train_loss"]), rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_resume_after_kill_9_continues_identically(toy, straight, jax_cache, tmp_path):
+  killed = tmp_path / "killed"
+  proc = subprocess.Popen(_train_cmd(toy, killed, STEPS), env=_env(jax_cache), stdout=subprocess.DEVNULL,
+                          stderr=subprocess.DEVNULL)
+  deadline = time.time() + 600
+  while not _finished_steps(killed) and time.time() < deadline and proc.poll() is None:
+    time.sleep(0.01)
+  proc.send_signal(signal.SIGKILL)
+  proc.wait()
+  at_kill = _finished_steps(killed)
+  assert at_kill and at_kill[-1] < STEPS, f"kill came too late to test resuming (checkpoints {at_kill})"
+  subprocess.run(_train_cmd(toy, killed, STEPS), check=True, env=_env(jax_cache), capture_output=True, timeout=600)
+  _assert_same_run(straight, killed, STEPS)
+
+
+@pytest.mark.slow
+def test_sigterm_checkpoints_exits_and_resumes_identically_also_on_fewer_devices(toy, straight, jax_cache,
+                                                                                  tmp_path):
+  """SIGTERM mid-run: a checkpoint of the step under way, exit 0. Resumed on the same 2
+  devices the run ends as the uninterrupted one; resumed on 1 device (its own resume
+  path, another mesh) it reads the same batches and ends at the right step, finite."""
+  termed = tmp_path / "termed"
+  cmd = [sys.executable, RUNNER] + _train_cmd(toy, termed, STEPS)[3:]  # RUNNER in place of -m nerfcast.train
+  proc = subprocess.Popen(cmd, env=dict(_env(jax_cache), NERFCAST_TEST_BATCH_DELAY="0.1"),
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+  deadline = time.time() + 600
+  while not _finished_steps(termed) and time.time() < deadline and proc.poll() is None:
+    time.sleep(0.01)
+  proc.send_signal(signal.SIGTERM)
+  out, err = proc.communicate(timeout=300)
+  assert proc.returncode == 0, err[-3000:]
+  stopped_at = int(re.search(r"SIGTERM: wrote checkpoint at step (\d+)", err).group(1))
+  assert 5 <= stopped_at < STEPS
+  assert _finished_steps(termed)[-1] == stopped_at  # the step under way, not the last periodic one
+  assert json.loads(out.strip().splitlines()[-1]) == {}  # no final eval of a stopped run
+  assert not (termed / "metrics.csv").exists()  # no final row either: the run did not end
+
+  other_mesh = tmp_path / "one_device"
+  shutil.copytree(termed, other_mesh)
+  subprocess.run(_train_cmd(toy, termed, STEPS), check=True, env=_env(jax_cache), capture_output=True, timeout=600)
+  _assert_same_run(straight, termed, STEPS)
+
+  env1 = dict(_env(jax_cache), JAX_NUM_CPU_DEVICES="1")
+  subprocess.run(_train_cmd(toy, other_mesh, STEPS), check=True, env=env1, capture_output=True, timeout=600)
+  assert len(json.loads((other_mesh / "run_info.json").read_text())["devices"]) == 1
+  state, meta = _restore_raw(other_mesh, STEPS)
+  _, meta_straight = _restore_raw(straight, STEPS)
+  assert meta["step"] == STEPS and meta["data"] == meta_straight["data"]
+  leaves = jax.tree.leaves(state)
+  assert leaves and all(np.all(np.isfinite(np.asarray(x))) for x in leaves
+                        if np.issubdtype(np.asarray(x).dtype, np.inexact))
 
 
 # ------------------------------------------------------------------- run outputs
@@ -194,7 +253,6 @@ def test_run_writes_config_metrics_and_plot(toy, tmp_path):
   assert (run / "psnr_vs_time.png").stat().st_size > 1000
   config = (run / "config.gin").read_text()
   assert "TrainConfig.max_steps = 6" in config and "DataConfig.color_space" in config
-  import json
   info = json.loads((run / "run_info.json").read_text())
   # The toy is marked 'standard' but has highlights: a label alone drops no cone casting.
   assert not any("cast_reflections" in s for s in info["skips"])

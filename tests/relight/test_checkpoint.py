@@ -1,6 +1,7 @@
 """Checkpoints of a real run (the real UNet and VAE, tiny): kill -9 then resume
 continues identically; SIGTERM writes a checkpoint (with the data-iterator state)
-and exits."""
+and exits, and the run resumes in a process with fewer devices."""
+import json
 import os
 import re
 import signal
@@ -28,10 +29,13 @@ def dataset(tmp_path_factory):
   return relight_tiny.write_toy_dataset(tmp_path_factory.mktemp("ds"), num_scenes=3, num_train=5, size=16)
 
 
-def launch(out, dataset, delay="0"):
+def launch(out, dataset, delay="0", devices=None, run=LONG):
+  """The train CLI on `run` in a subprocess (with `devices` CPU devices if given)."""
   cmd = [sys.executable, RUNNER, "--out", str(out), "--gin_bindings",
-         *relight_tiny.gin_bindings(dataset, **LONG)]
+         *relight_tiny.gin_bindings(dataset, **run)]
   env = dict(os.environ, RELIGHT_TEST_BATCH_DELAY=delay)
+  if devices is not None:
+    env["JAX_NUM_CPU_DEVICES"] = str(devices)
   return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -76,17 +80,35 @@ def test_resume_after_kill9_continues_identically(dataset, tmp_path):
     np.testing.assert_allclose(a, np.asarray(b), rtol=1e-6, atol=1e-7)
 
 
-def test_sigterm_writes_a_checkpoint_and_exits(dataset, tmp_path):
+def test_sigterm_writes_a_checkpoint_exits_and_resumes_on_another_device_count(dataset, tmp_path):
+  """SIGTERM on 2 devices: a checkpoint with the data-iterator state, exit 0. The same folder
+  resumed by the train CLI in a process with 1 device (its own resume path, re-laid out on
+  the smaller mesh) trains to the last step, finite."""
   out = tmp_path / "term"
-  proc = launch(out, dataset, delay="0.15")
+  all_devices = dict(LONG, num_devices=None)  # the mesh is every device the process has
+  proc = launch(out, dataset, delay="0.15", devices=2, run=all_devices)
   wait_for_rows(proc, out, 5)
   proc.send_signal(signal.SIGTERM)
   _, err = proc.communicate(timeout=120)
   assert proc.returncode == 0, err[-3000:]
   step = int(re.search(r"SIGTERM: wrote checkpoint at step (\d+)", err).group(1))
   assert 5 <= step < TOTAL
+  summary = json.loads((out / "run.json").read_text())
+  assert summary["stopped"] == "SIGTERM" and summary["mesh"] == {"data": 2, "fsdp": 1}
   state, record = relight_tiny.final_params(out)
   assert int(state["step"]) == step
   # One batch of 8 per step over 3 scenes: the iterator is at sample 8 * step.
   assert (record["data"]["epoch"], record["data"]["position"]) == divmod(8 * step, 3)
   assert record["stage"] == (0 if step <= 2 else 1)
+
+  proc = launch(out, dataset, devices=1, run=all_devices)
+  _, err = proc.communicate(timeout=300)
+  assert proc.returncode == 0, err[-3000:]
+  assert f"resumed from step {step} (stage {record['stage']}) on a mesh of {{'data': 1, 'fsdp': 1}}" in err
+  summary = json.loads((out / "run.json").read_text())
+  assert summary["stopped"] is None and summary["step"] == TOTAL and summary["mesh"] == {"data": 1, "fsdp": 1}
+  state, record = relight_tiny.final_params(out)
+  assert int(state["step"]) == TOTAL and record["stage"] == 2
+  assert [s for s, _ in relight_tiny.read_losses(out)] == list(range(1, TOTAL + 1))
+  leaves = [np.asarray(x) for x in jax.tree.leaves(state)]
+  assert all(np.all(np.isfinite(x)) for x in leaves if np.issubdtype(x.dtype, np.inexact))
