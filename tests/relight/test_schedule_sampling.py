@@ -174,3 +174,29 @@ def test_guided_unet_sampling_is_finite_at_extremes(tiny_unet):
                           compute_dtype=jnp.bfloat16, dynamic_threshold=0.995, clip_x0=4.0)
     assert out.shape == cond.shape and np.all(np.isfinite(np.asarray(out)))
     assert np.abs(np.asarray(out)).max() <= 4.0 + 1e-5
+
+
+def test_guided_sampling_gradients_are_finite_at_extremes():
+  """The same extremes (guidance 10, bf16, zero-SNR start, x0 guards), now the gradient of
+  a scalar of the sample w.r.t. the UNet's parameters, through the solver: finite. A
+  one-level UNet (every block kind) keeps the backward compile short."""
+  unet = host_init(lambda: MultiviewUNet(UNetConfig(channels=(32,), attention_levels=(True,)),
+                                         rngs=nnx.Rngs(0)), seed=3)
+  b, n, h, w = 1, 3, 8, 8
+  rng = np.random.default_rng(6)
+  cond = jnp.asarray(rng.normal(size=(b, n, h, w, 8)) * 3, jnp.float32)
+  rays = jnp.asarray(rng.normal(size=(b, n, h, w, 6)), jnp.float32)
+  ref = jnp.zeros((b, n, h, w, 1)).at[:, 0].set(1.0)
+  schedule = sched.NoiseSchedule()
+  assert sampling.plan(schedule, n, "ddim", 2).alpha[0] == 0.0  # the solver starts at zero SNR
+
+  def loss(m):
+    out = sampling.sample(m, cond, rays, ref, sampler="ddim", steps=2, guidance_scale=10.0,
+                          rng=jax.random.key(1), schedule=schedule, compute_dtype=jnp.bfloat16,
+                          dynamic_threshold=0.995, clip_x0=4.0)
+    return jnp.mean(jnp.square(out))
+
+  grads = nnx.jit(nnx.grad(loss))(unet)
+  leaves = [np.asarray(x, np.float32) for x in jax.tree.leaves(grads)]
+  assert leaves and all(np.all(np.isfinite(x)) for x in leaves), "non-finite gradients"
+  assert sum(float(np.abs(x).sum()) for x in leaves) > 0, "all gradients zero"

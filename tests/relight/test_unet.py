@@ -81,6 +81,16 @@ def test_bf16_forward_close_to_f32_and_finite_on_extreme_inputs(unet):
   assert rel < 0.05, rel
   huge = {k: (v * 1e3 if k != "reference_map" else v) for k, v in batch.items()}
   assert np.all(np.isfinite(np.asarray(f(unet, huge, t, jnp.bfloat16))))
+  # ... and so are the gradients through those bf16 activations: d(mean out^2)/d params.
+  grads = nnx.jit(nnx.grad(lambda m: jnp.mean(jnp.square(f(m, huge, t, jnp.bfloat16)))))(unet)
+  assert_finite_nonzero(grads)
+
+
+def assert_finite_nonzero(grads):
+  """Every gradient leaf finite (no nan_to_num anywhere), and some of them non-zero."""
+  leaves = [np.asarray(x, np.float32) for x in jax.tree.leaves(grads)]
+  assert leaves and all(np.all(np.isfinite(x)) for x in leaves), "non-finite gradients"
+  assert sum(float(np.abs(x).sum()) for x in leaves) > 0, "all gradients zero"
 
 
 @pytest.mark.slow
@@ -94,10 +104,7 @@ def test_bf16_training_gradients_are_finite(unet):
     return nnx.grad(lambda m: losses.diffusion_loss(
         m, batch, rng, schedule, drop_prob=0.5, compute_dtype=jnp.bfloat16)[0])(m)
 
-  g = grads(unet, batch, jax.random.key(3))
-  leaves = jax.tree.leaves(g)
-  assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
-  assert sum(float(jnp.sum(jnp.abs(x))) for x in leaves) > 0
+  assert_finite_nonzero(grads(unet, batch, jax.random.key(3)))
 
 
 @pytest.mark.slow
