@@ -138,6 +138,30 @@ def validate_pose(c2w, where) -> np.ndarray:
   return np.asarray(c2w, np.float64)
 
 
+def pinhole_rays(intrinsics, camera_to_world, u, v, xp=np):
+  """Origins and unit directions of the rays through image points (u, v) of N cameras.
+
+  The one pinhole ray function (nerfcast's pixel rays and relight's raymaps use it).
+  Args:
+    intrinsics: [N, 3, 3] K matrices (pixels).
+    camera_to_world: [N, 4, 4] OpenGL camera-to-world.
+    u, v: [H, W] image points in pixels (u right, v down; pixel (i, j)'s centre is
+      (i + 0.5, j + 0.5)).
+    xp: the array namespace, numpy (float64 on the host) or jax.numpy (traceable in jit).
+  Returns:
+    origins [N, H, W, 3], directions [N, H, W, 3] (unit length), in xp's arrays.
+  """
+  fx, fy = intrinsics[:, 0, 0, None, None], intrinsics[:, 1, 1, None, None]
+  cx, cy = intrinsics[:, 0, 2, None, None], intrinsics[:, 1, 2, None, None]
+  x = (u[None] - cx) / fx
+  y = -(v[None] - cy) / fy  # image v down, camera y up
+  cam = xp.stack([x, y, -xp.ones_like(x)], axis=-1)  # the camera looks down -z
+  world = xp.einsum("nij,nhwj->nhwi", camera_to_world[:, :3, :3], cam)
+  directions = world / xp.linalg.norm(world, axis=-1, keepdims=True)
+  origins = xp.broadcast_to(camera_to_world[:, None, None, :3, 3], directions.shape)
+  return origins, directions
+
+
 def pixel_rays(intrinsics, camera_to_world, height: int, width: int) -> dict:
   """Rays through pixel centres.
 
@@ -151,18 +175,13 @@ def pixel_rays(intrinsics, camera_to_world, height: int, width: int) -> dict:
   """
   k = np.asarray(intrinsics, np.float64)
   c2w = np.asarray(camera_to_world, np.float64)
-  i, j = np.meshgrid(np.arange(width + 1, dtype=np.float64) + 0.5,
+  # One column past the right edge: the last pixel's spacing to its neighbour.
+  u, v = np.meshgrid(np.arange(width + 1, dtype=np.float64) + 0.5,
                      np.arange(height, dtype=np.float64) + 0.5, indexing="xy")
-  fx, fy = k[:, 0, 0, None, None], k[:, 1, 1, None, None]
-  cx, cy = k[:, 0, 2, None, None], k[:, 1, 2, None, None]
-  cam = np.stack([(i - cx) / fx, -(j - cy) / fy, -np.ones_like(i - cx)], axis=-1)
-  world = np.einsum("nij,nhwj->nhwi", c2w[:, :3, :3], cam)
-  world /= np.linalg.norm(world, axis=-1, keepdims=True)
+  origins, world = pinhole_rays(k, c2w, u, v)
   spacing = np.linalg.norm(world[:, :, 1:] - world[:, :, :-1], axis=-1, keepdims=True)
-  directions = world[:, :, :-1]
-  origins = np.broadcast_to(c2w[:, None, None, :3, 3], directions.shape)
   return {
-      "origins": origins.astype(np.float32),
-      "directions": directions.astype(np.float32),
+      "origins": origins[:, :, :-1].astype(np.float32),
+      "directions": world[:, :, :-1].astype(np.float32),
       "radii": (spacing * 2.0 / np.sqrt(12.0)).astype(np.float32),
   }

@@ -10,6 +10,8 @@ at the origin looking down -z and the model never sees world coordinates.
 """
 import jax.numpy as jnp
 
+from eval import cameras
+
 
 def relative_poses(c2w, ref_index=0):
   """c2w [N, 4, 4] -> poses in the reference camera's frame, [N, 4, 4]."""
@@ -17,7 +19,7 @@ def relative_poses(c2w, ref_index=0):
 
 
 def camera_rays(c2w, intrinsics, latent_hw, image_hw):
-  """Ray origins and unit directions at latent-pixel centres.
+  """Ray origins and unit directions at latent-pixel centres (eval.cameras.pinhole_rays).
 
   Args:
     c2w: [N, 4, 4] camera-to-world (OpenGL convention).
@@ -33,15 +35,7 @@ def camera_rays(c2w, intrinsics, latent_hw, image_hw):
   u = (jnp.arange(w) + 0.5) * (big_w / w)
   v = (jnp.arange(h) + 0.5) * (big_h / h)
   uu, vv = jnp.meshgrid(u, v)  # [h, w]
-  fx, fy = intrinsics[:, 0, 0], intrinsics[:, 1, 1]
-  cx, cy = intrinsics[:, 0, 2], intrinsics[:, 1, 2]
-  x = (uu[None] - cx[:, None, None]) / fx[:, None, None]
-  y = -(vv[None] - cy[:, None, None]) / fy[:, None, None]  # image v down, camera y up
-  d_cam = jnp.stack([x, y, -jnp.ones_like(x)], axis=-1)  # looks down -z
-  d_world = jnp.einsum("nij,nhwj->nhwi", c2w[:, :3, :3], d_cam)
-  d_world = d_world / jnp.linalg.norm(d_world, axis=-1, keepdims=True)
-  origins = jnp.broadcast_to(c2w[:, None, None, :3, 3], d_world.shape)
-  return origins, d_world
+  return cameras.pinhole_rays(intrinsics, c2w, uu, vv, xp=jnp)
 
 
 def raymaps(c2w, intrinsics, latent_hw, image_hw, ref_index=0):

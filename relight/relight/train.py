@@ -79,10 +79,6 @@ def as_stage(s) -> Stage:
   return s if isinstance(s, Stage) else Stage(**dict(s))
 
 
-PAPER_STAGES = (Stage(8, 200_000, 1e-4, 1000), Stage(16, 100_000, 1e-4), Stage(32, 50_000, 1e-4),
-                Stage(64, 50_000, 1e-4))
-
-
 @dataclasses.dataclass(frozen=True)
 class Plan:
   """Stage k covers global steps [starts[k], starts[k] + stages[k].steps); stage 0 is the VAE."""

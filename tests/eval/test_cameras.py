@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+import camera_reference
 from eval import cameras
 
 
@@ -67,6 +68,22 @@ def test_pixel_rays_centre_and_radii():
   # Top-left pixel points up (+z) and left (-x) for a camera looking along +y with z up.
   assert d[0, 0, 2] > 0 and d[0, 0, 0] < 0
   np.testing.assert_allclose(rays["radii"][0, 1, 1, 0], (1 / 10) * 2 / np.sqrt(12), rtol=0.02)
+
+
+def test_pixel_rays_project_back_onto_their_pixel_centres():
+  """Brute force, pixel by pixel: each ray, projected with the inverted pose and K, lands
+  on its pixel's centre in front of the camera (random poses, off-centre K, H != W)."""
+  c2w, k = camera_reference.random_cameras(np.random.default_rng(2), 3, 5, 7)
+  rays = cameras.pixel_rays(k, c2w, 5, 7)
+  assert rays["directions"].shape == (3, 5, 7, 3) and rays["radii"].shape == (3, 5, 7, 1)
+  camera_reference.check_rays(rays["origins"], rays["directions"], c2w, k, camera_reference.pixel_centres(5, 7))
+  # Also in jax (relight's raymaps trace it in jit): the same rays.
+  import jax.numpy as jnp
+  u, v = np.meshgrid(np.arange(7) + 0.5, np.arange(5) + 0.5)
+  o, d = cameras.pinhole_rays(jnp.asarray(k, jnp.float32), jnp.asarray(c2w, jnp.float32),
+                              jnp.asarray(u, jnp.float32), jnp.asarray(v, jnp.float32), xp=jnp)
+  np.testing.assert_allclose(np.asarray(d), rays["directions"], atol=1e-5)
+  np.testing.assert_allclose(np.asarray(o), rays["origins"], atol=1e-5)
 
 
 @pytest.mark.parametrize("bad, needle", [

@@ -8,6 +8,7 @@ from eval import imageio
 from eval.errors import InputError
 from eval.scene import load_scene, save_scene
 from eval.toy_scene import write_toy_scene
+import camera_reference
 from nerfcast import data as data_lib
 from nerfcast import skips
 from nerfcast.model import NerfCastConfig
@@ -18,6 +19,19 @@ def toy(tmp_path_factory):
   root = tmp_path_factory.mktemp("toy") / "scene"
   write_toy_scene(root, num_train=4, num_test=2, size=16)
   return root
+
+
+def test_scene_rays_project_back_onto_their_pixel_centres(toy):
+  """Brute force, pixel by pixel: every training ray of the scene projects (the frame's
+  inverted pose, then its K) onto its own pixel's centre, in front of the camera."""
+  data = data_lib.SceneData(toy, load_test=False)
+  frames = load_scene(toy).frames_in("train")
+  c2w = np.stack([f.camera_to_world for f in frames])
+  k = np.stack([f.intrinsics.matrix() for f in frames])
+  n, h, w = data.train.shape
+  assert n == len(frames)
+  camera_reference.check_rays(data.train.rays["origins"], data.train.rays["directions"], c2w, k,
+                              camera_reference.pixel_centres(h, w))
 
 
 def test_near_far_enclose_the_bounds_for_every_ray(toy):

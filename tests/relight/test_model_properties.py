@@ -10,6 +10,7 @@ import pytest
 from flax import nnx
 from scipy.spatial.transform import Rotation
 
+import camera_reference
 from relight import raymap
 from relight.unet import MultiviewUNet, UNetConfig, host_init
 
@@ -117,6 +118,15 @@ def test_raymap_rays_pass_through_projected_points():
     np.testing.assert_allclose(o, rel[view, :3, 3], atol=1e-5)
     dist = np.linalg.norm(np.cross(p_ref[:3] - o, d))
     assert dist < 1e-4 and np.dot(p_ref[:3] - o, d) > 0
+
+
+def test_camera_rays_project_back_onto_latent_pixel_centres():
+  """Brute force, latent pixel by latent pixel: each ray projects (inverted pose, then K of
+  the full image) onto the centre of the image area its latent pixel covers."""
+  c2w, k = camera_reference.random_cameras(np.random.default_rng(3), 2, 48, 64)
+  o, d = raymap.camera_rays(jnp.asarray(c2w, jnp.float32), jnp.asarray(k, jnp.float32), (6, 8), (48, 64))
+  camera_reference.check_rays(np.asarray(o), np.asarray(d), c2w, k,
+                              camera_reference.pixel_centres(6, 8, image_hw=(48, 64)), atol_px=2e-3)
 
 
 def test_raymap_reference_camera_is_canonical_and_invariant_to_world_frame():
