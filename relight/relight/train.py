@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import functools
 import json
 import math
 import sys
@@ -398,6 +397,27 @@ def plot_loss(csv_path: Path, png_path: Path) -> None:
   plt.close(fig)
 
 
+@dataclasses.dataclass
+class _Run:
+  """A run once set up (`_setup`): what resuming it (`_resume`) and its stage loop
+  (`_stage_loop`) need."""
+  out: Path
+  plan: Plan
+  decoder_k: int | None  # index of the decoder fine-tuning stage, if any
+  mesh: object
+  iterator: data_lib.SceneBatchIterator
+  fns: StepFns
+  state: dict  # the initial state (host), laid out on the mesh by _resume
+  shardings: object
+  checkpointer: ckpt_lib.Checkpointer
+  seed: int
+  batch_size: int
+  latent_scale_batches: int
+  progress: bool
+  end: int  # the last global step this call trains (plan end or stop_at_step)
+  record_fields: dict  # the record's entries fixed for the run (configs, options)
+
+
 @gin.configurable(denylist=["out"])
 def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, batch_size: int = 8,
           image_size: int = 32, seed: int = 0, ema_decay: float = 0.999, clip_norm: float = 1.0,
@@ -433,6 +453,56 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
     `heldout_frames` views every `heldout_every` denoiser steps and at each stage end
     (HeldoutScorer: heldout.csv, heldout.png). Single-process runs only.
   """
+  run = _setup(out, dataset=dataset, stages=stages, vae_stage=vae_stage, batch_size=batch_size,
+               image_size=image_size, seed=seed, ema_decay=ema_decay, clip_norm=clip_norm,
+               kl_weight=kl_weight, vae_lpips_weight=vae_lpips_weight, vae_lpips_net=vae_lpips_net,
+               drop_prob=drop_prob, compute_dtype=compute_dtype, num_devices=num_devices, fsdp=fsdp,
+               checkpoint_every=checkpoint_every, max_to_keep=max_to_keep,
+               async_checkpoints=async_checkpoints, unet_config=unet_config, vae_config=vae_config,
+               latent_scale_batches=latent_scale_batches, progress=progress, stop_at_step=stop_at_step,
+               decoder_stage=decoder_stage, color_transfer_inputs=color_transfer_inputs,
+               residual_latents=residual_latents)
+  state, record, start = _resume(run)
+  out, mesh = run.out, run.mesh
+  stop = StopFlag()
+  stop.install()
+  log = LossLog(out / "loss.csv", start)
+  scorer = None
+  try:
+    if heldout is not None and heldout_every > 0:
+      if jax.process_count() > 1:
+        _log("held-out scoring runs in single-process runs only; skipped")
+      else:
+        scorer = HeldoutScorer(out, heldout, every=heldout_every, frames=heldout_frames,
+                               max_scenes=heldout_scenes, image_size=image_size,
+                               sampler_steps=heldout_sampler_steps, resume_step=start,
+                               color_transfer=color_transfer_inputs, residual=residual_latents)
+    state, record, step, loss, stopped = _stage_loop(run, state, record, start, stop, log, scorer)
+  finally:
+    stop.uninstall()
+    log.close()
+    if scorer is not None:
+      scorer.close()
+    run.checkpointer.close()
+  latent_scale = record.get("latent_scale")
+  if jax.process_index() == 0:
+    (out / "config_operative.gin").write_text(gin.operative_config_str())
+    plot_loss(out / "loss.csv", out / "loss.png")
+    summary = {"step": step, "stage": record["stage"], "loss": loss, "stopped": stopped,
+               "mesh": dict(mesh.shape), "latent_scale": latent_scale}
+    (out / "run.json").write_text(json.dumps(summary, indent=1))
+  return {"step": step, "stage": record["stage"], "loss": loss, "stopped": stopped,
+          "state": state, "latent_scale": latent_scale, "mesh": mesh}
+
+
+def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema_decay, clip_norm,
+           kl_weight, vae_lpips_weight, vae_lpips_net, drop_prob, compute_dtype, num_devices, fsdp,
+           checkpoint_every, max_to_keep, async_checkpoints, unet_config, vae_config,
+           latent_scale_batches, progress, stop_at_step, decoder_stage, color_transfer_inputs,
+           residual_latents) -> _Run:
+  """Checks the arguments and reads the dataset (before anything is written), then makes
+  the run folder, mesh, data iterator, models, initial state, step functions and
+  checkpointer. Arguments: train's."""
   out = Path(out)
   unet_config = unet_config or unet_lib.UNetConfig()
   vae_config = vae_config or vae_lib.VAEConfig()
@@ -474,121 +544,105 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
   vae_tx, unet_tx = optimizer(clip_norm), optimizer(clip_norm)
   state = {"vae": init_part(vae_params, vae_tx), "unet": init_part(unet_params, unet_tx),
            "step": jnp.zeros((), jnp.int32)}
-  shardings = mesh_lib.state_shardings(mesh, state)
   fns = StepFns(unet_graph, unet_rest, vae_graph, vae_rest, vae_tx, unet_tx,
                 schedule_lib.NoiseSchedule(), ema_decay, kl_weight, drop_prob, dtype,
                 vae_lpips_weight=float(vae_lpips_weight), vae_lpips_net=vae_lpips_net,
                 vae_lpips_params=lpips_params, denoiser_start=vae_stage.steps,
                 residual_latents=bool(residual_latents))
-
   checkpointer = ckpt_lib.Checkpointer(out / "checkpoints", save_every=checkpoint_every,
                                        max_to_keep=max_to_keep, use_async=async_checkpoints)
-  record = {"stage": 0, "latent_scale": None, "data": iterator.state()}
-  start = checkpointer.latest_step()
-  if start is not None:
-    state, record = checkpointer.restore(start, ckpt_lib.abstract_like(state, shardings))
-    iterator.restore(record["data"])
-    _log(f"resumed from step {start} (stage {record['stage']}) on a mesh of {dict(mesh.shape)}")
-  else:
-    state = jax.device_put(state, shardings)
-    start = 0
-  latent_scale = record.get("latent_scale")
-
-  stop = StopFlag()
-  stop.install()
-  log = LossLog(out / "loss.csv", start)
-  train_seconds = log.train_seconds()
-  scorer = None
-  if heldout is not None and heldout_every > 0:
-    if jax.process_count() > 1:
-      _log("held-out scoring runs in single-process runs only; skipped")
-    else:
-      scorer = HeldoutScorer(out, heldout, every=heldout_every, frames=heldout_frames,
-                             max_scenes=heldout_scenes, image_size=image_size,
-                             sampler_steps=heldout_sampler_steps, resume_step=start,
-                             color_transfer=color_transfer_inputs, residual=residual_latents)
-  step, loss, stopped = start, float("nan"), None
   end = plan.total_steps if stop_at_step is None else min(plan.total_steps, stop_at_step)
-  try:
-    for k, (stage_start, stage) in enumerate(zip(plan.starts, plan.stages)):
-      stage_end = min(stage_start + stage.steps, end)
-      if step >= stage_end:
-        continue
-      iterator.set_frames(stage.frames)
-      if k >= 1 and latent_scale is None:
-        latent_scale = _measure_scale(fns, state, iterator, mesh, batch_size, latent_scale_batches)
-        _log(f"latent scale measured on data: {latent_scale:.4f}")
-      batch = mesh_lib.global_batch(mesh, iterator.next_local(), batch_size)
-      if k == 0:
-        fn = jit_step(fns.vae_step, mesh, shardings, batch, 2)
-        extra = ()
-      elif k == decoder_k:
-        fn = jit_step(fns.decoder_step, mesh, shardings, batch, 3)
-        extra = None  # the stage step, per step below
-      else:
-        fn = jit_step(fns.denoiser_step, mesh, shardings, batch, 3)
-        extra = (jnp.float32(latent_scale),)
-      bar = _progress(progress, stage_start, stage_end, step, k, stage, decoder_k)
-      while True:
-        t0 = time.perf_counter()
-        lr = stage.learning_rate(step - stage_start)
-        step_extra = (jnp.int32(step - stage_start),) if extra is None else extra
-        state, metrics = fn(state, batch, step_rng(seed, step), jnp.float32(lr), *step_extra)
-        loss = float(metrics["loss"])
-        if not np.isfinite(loss):
-          raise FloatingPointError(f"non-finite loss {loss} at step {step} (stage {k})")
-        step += 1
-        seconds = time.perf_counter() - t0
-        train_seconds += seconds
-        log.write(step=step, stage=k, frames=stage.frames, loss=f"{loss:.6g}",
-                  grad_norm=f"{float(metrics['grad_norm']):.6g}", lr=f"{lr:.6g}",
-                  seconds=f"{seconds:.4f}")
-        postfix = {"loss": f"{loss:.4f}"}
-        if scorer is not None and k >= 1 and scorer.due(step - stage_start, stage_end - stage_start):
-          held = scorer.score(fns, state, latent_scale, step=step, stage=k, frames=stage.frames,
-                              train_seconds=train_seconds)
-          postfix["heldout_psnr"] = f"{held:.2f}"
-          if bar is None:
-            _log(f"step {step}: held-out PSNR {held:.2f} dB")
-        if bar is not None:
-          bar.update(1)
-          bar.set_postfix(**postfix)
-        # "frames": the last denoiser stage's N (the CLI's default group size), also after
-        # the decoder stage, whose batches are single views.
-        frames = stage.frames if 0 < k != decoder_k else record.get("frames", stage.frames)
-        record = {"stage": k, "latent_scale": latent_scale, "data": iterator.state(),
-                  "frames": frames, "unet_config": _config_dict(unet_config),
-                  "vae_config": _config_dict(vae_config), "image_size": image_size,
-                  "color_transfer_inputs": bool(color_transfer_inputs),
-                  "residual_latents": bool(residual_latents)}
-        if stop.agreed():
-          checkpointer.save(step, state, record, force=True)
-          checkpointer.wait()
-          stopped = "SIGTERM"
-          _log(f"SIGTERM: wrote checkpoint at step {step}; exiting")
-          break
-        checkpointer.save(step, state, record, force=step == stage_end)
-        if step >= stage_end:
-          break
-        batch = mesh_lib.global_batch(mesh, iterator.next_local(), batch_size)
+  record_fields = {"unet_config": _config_dict(unet_config), "vae_config": _config_dict(vae_config),
+                   "image_size": image_size, "color_transfer_inputs": bool(color_transfer_inputs),
+                   "residual_latents": bool(residual_latents)}
+  return _Run(out, plan, decoder_k, mesh, iterator, fns, state, mesh_lib.state_shardings(mesh, state),
+              checkpointer, seed, batch_size, latent_scale_batches, progress, end, record_fields)
+
+
+def _resume(run: _Run):
+  """(state on the mesh, record, start step): from the latest checkpoint (re-laid out on
+  this run's mesh, the data iterator restored), or the initial state at step 0."""
+  record = {"stage": 0, "latent_scale": None, "data": run.iterator.state()}
+  start = run.checkpointer.latest_step()
+  if start is None:
+    return jax.device_put(run.state, run.shardings), record, 0
+  state, record = run.checkpointer.restore(start, ckpt_lib.abstract_like(run.state, run.shardings))
+  run.iterator.restore(record["data"])
+  _log(f"resumed from step {start} (stage {record['stage']}) on a mesh of {dict(run.mesh.shape)}")
+  return state, record, start
+
+
+def _stage_loop(run: _Run, state, record, start: int, stop: StopFlag, log: LossLog, scorer):
+  """Trains from `start` to run.end stage by stage (one jitted step per stage: the batch
+  shape changes), logging and checkpointing each step; a SIGTERM agreed by all processes
+  checkpoints the step done and stops. Returns (state, record, step, loss, stopped)."""
+  plan, mesh, iterator, fns, seed = run.plan, run.mesh, run.iterator, run.fns, run.seed
+  latent_scale = record.get("latent_scale")
+  train_seconds = log.train_seconds()
+  step, loss, stopped = start, float("nan"), None
+  for k, (stage_start, stage) in enumerate(zip(plan.starts, plan.stages)):
+    stage_end = min(stage_start + stage.steps, run.end)
+    if step >= stage_end:
+      continue
+    iterator.set_frames(stage.frames)
+    if k >= 1 and latent_scale is None:
+      latent_scale = _measure_scale(fns, state, iterator, mesh, run.batch_size, run.latent_scale_batches)
+      _log(f"latent scale measured on data: {latent_scale:.4f}")
+    batch = mesh_lib.global_batch(mesh, iterator.next_local(), run.batch_size)
+    if k == 0:
+      fn = jit_step(fns.vae_step, mesh, run.shardings, batch, 2)
+      extra = ()
+    elif k == run.decoder_k:
+      fn = jit_step(fns.decoder_step, mesh, run.shardings, batch, 3)
+      extra = None  # the stage step, per step below
+    else:
+      fn = jit_step(fns.denoiser_step, mesh, run.shardings, batch, 3)
+      extra = (jnp.float32(latent_scale),)
+    bar = _progress(run.progress, stage_start, stage_end, step, k, stage, run.decoder_k)
+    while True:
+      t0 = time.perf_counter()
+      lr = stage.learning_rate(step - stage_start)
+      step_extra = (jnp.int32(step - stage_start),) if extra is None else extra
+      state, metrics = fn(state, batch, step_rng(seed, step), jnp.float32(lr), *step_extra)
+      loss = float(metrics["loss"])
+      if not np.isfinite(loss):
+        raise FloatingPointError(f"non-finite loss {loss} at step {step} (stage {k})")
+      step += 1
+      seconds = time.perf_counter() - t0
+      train_seconds += seconds
+      log.write(step=step, stage=k, frames=stage.frames, loss=f"{loss:.6g}",
+                grad_norm=f"{float(metrics['grad_norm']):.6g}", lr=f"{lr:.6g}",
+                seconds=f"{seconds:.4f}")
+      postfix = {"loss": f"{loss:.4f}"}
+      if scorer is not None and k >= 1 and scorer.due(step - stage_start, stage_end - stage_start):
+        held = scorer.score(fns, state, latent_scale, step=step, stage=k, frames=stage.frames,
+                            train_seconds=train_seconds)
+        postfix["heldout_psnr"] = f"{held:.2f}"
+        if bar is None:
+          _log(f"step {step}: held-out PSNR {held:.2f} dB")
       if bar is not None:
-        bar.close()
-      if stopped:
+        bar.update(1)
+        bar.set_postfix(**postfix)
+      # "frames": the last denoiser stage's N (the CLI's default group size), also after
+      # the decoder stage, whose batches are single views.
+      frames = stage.frames if 0 < k != run.decoder_k else record.get("frames", stage.frames)
+      record = {"stage": k, "latent_scale": latent_scale, "data": iterator.state(),
+                "frames": frames, **run.record_fields}
+      if stop.agreed():
+        run.checkpointer.save(step, state, record, force=True)
+        run.checkpointer.wait()
+        stopped = "SIGTERM"
+        _log(f"SIGTERM: wrote checkpoint at step {step}; exiting")
         break
-  finally:
-    stop.uninstall()
-    log.close()
-    if scorer is not None:
-      scorer.close()
-    checkpointer.close()
-  if jax.process_index() == 0:
-    (out / "config_operative.gin").write_text(gin.operative_config_str())
-    plot_loss(out / "loss.csv", out / "loss.png")
-    summary = {"step": step, "stage": record["stage"], "loss": loss, "stopped": stopped,
-               "mesh": dict(mesh.shape), "latent_scale": latent_scale}
-    (out / "run.json").write_text(json.dumps(summary, indent=1))
-  return {"step": step, "stage": record["stage"], "loss": loss, "stopped": stopped,
-          "state": state, "latent_scale": latent_scale, "mesh": mesh}
+      run.checkpointer.save(step, state, record, force=step == stage_end)
+      if step >= stage_end:
+        break
+      batch = mesh_lib.global_batch(mesh, iterator.next_local(), run.batch_size)
+    if bar is not None:
+      bar.close()
+    if stopped:
+      break
+  return state, record, step, loss, stopped
 
 
 def _measure_scale(fns, state, iterator, mesh, batch_size, num_batches):
