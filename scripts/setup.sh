@@ -22,16 +22,21 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   pipq() { .venv/bin/python -m pip install -q "$@" 2>&1 | grep -v '^WARNING: Location' || true; }
   pipq -c requirements/constraints.txt -r requirements/base.txt -r requirements/datagen.txt -r requirements/ray.txt
   pipq --no-deps -r requirements/lpips.txt
-  # "compat" editables put each member's folder on sys.path (a .pth entry). The default
-  # finder-based ones lose to the repo root's same-named member folders whenever the
-  # current directory is the root (`python -m launch.demo`): `import datagen` then
-  # gives an empty namespace package instead of datagen/datagen.
-  pipq --no-deps --config-settings editable_mode=compat -e eval -e nerfcast -e relight -e datagen -e launch
+  # The members: pyproject.toml's workspace list (scripts/members.py reads it). Each
+  # member's pyproject maps its packages from its own folder (package-dir "" = "."), so
+  # the editable install is a static .pth entry of that folder; the default finder-based
+  # one would lose to the repo root's same-named member folders whenever the current
+  # directory is the root (`python -m launch.demo`): `import datagen` then gives an
+  # empty namespace package instead of datagen/datagen.
+  members=$(.venv/bin/python scripts/members.py . --names)
+  # shellcheck disable=SC2046  # one -e per member
+  pipq --no-deps $(printf -- '-e %s ' $members)
   # Run from the repo root, as the README's commands are: every member must import as
   # its real package (a __file__), not as a namespace made of the root's folder.
-  .venv/bin/python -c "import jax, flax, optax, orbax.checkpoint, gin, OpenImageIO, mitsuba, ray, eval, nerfcast, relight, datagen, launch
-bad = [m.__name__ for m in (eval, nerfcast, relight, datagen, launch) if getattr(m, '__file__', None) is None]
-assert not bad, f'members import as namespace packages: {bad}'" \
+  .venv/bin/python -c "import importlib, sys
+import jax, flax, optax, orbax.checkpoint, gin, OpenImageIO, mitsuba, ray
+bad = [m for m in sys.argv[1:] if getattr(importlib.import_module(m), '__file__', None) is None]
+assert not bad, f'members import as namespace packages: {bad}'" $members \
     || { echo "setup: import check failed" >&2; exit 1; }
   echo "$want" > "$stamp"
 fi
