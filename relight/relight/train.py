@@ -16,7 +16,7 @@ uninterrupted run drew.
 
 Checkpoints (orbax, async) hold params, optimizer state and EMA of both
 models, the step, and a record with the stage index, the data-iterator state
-and the latent scale. SIGTERM writes a checkpoint and exits 0; after kill -9
+and the latent scale. SIGTERM (eval.stop) writes a checkpoint and exits 0; after kill -9
 the next start resumes from the latest complete checkpoint and continues
 identically. Restoring re-lays arrays out on the current mesh (8 -> 4 devices).
 
@@ -28,16 +28,11 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import functools
-import importlib
-import inspect
 import json
 import math
-import signal
 import sys
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import gin
 import jax
@@ -46,41 +41,16 @@ import numpy as np
 import optax
 from flax import nnx
 
+from eval.stop import StopFlag
 from relight import checkpoint as ckpt_lib
 from relight import conditioning
 from relight import data as data_lib
 from relight import heldout as heldout_lib
+from relight import losses as losses_lib
 from relight import mesh as mesh_lib
-
-# ----------------------------------------------------------------------------- model seam
-
-_MODEL_LIB = None
-
-
-def set_model_lib(lib) -> None:
-  """Replaces the model functions (tests use a stand-in of the same interface)."""
-  global _MODEL_LIB
-  _MODEL_LIB = lib
-
-
-def model_lib():
-  """The model interface the trainer uses (relight.unet / vae / raymap / diffusion)."""
-  global _MODEL_LIB
-  if _MODEL_LIB is None:
-    unet = importlib.import_module("relight.unet")
-    vae = importlib.import_module("relight.vae")
-    raymap = importlib.import_module("relight.raymap")
-    losses = importlib.import_module("relight.losses")
-    sampling = importlib.import_module("relight.sampling")
-    schedule = importlib.import_module("relight.schedule")
-    _MODEL_LIB = SimpleNamespace(
-        UNetConfig=unet.UNetConfig, MultiviewUNet=unet.MultiviewUNet,
-        VAEConfig=vae.VAEConfig, KLAutoencoder=vae.KLAutoencoder, host_init=unet.host_init,
-        raymaps=raymap.raymaps, diffusion_loss=losses.diffusion_loss,
-        vae_loss=losses.vae_loss, decoder_loss=losses.decoder_loss, sample=sampling.sample,
-        NoiseSchedule=schedule.NoiseSchedule)
-  return _MODEL_LIB
-
+from relight import schedule as schedule_lib
+from relight import unet as unet_lib
+from relight import vae as vae_lib
 
 # ----------------------------------------------------------------------------- config
 
@@ -106,10 +76,6 @@ class Stage:
 
 def as_stage(s) -> Stage:
   return s if isinstance(s, Stage) else Stage(**dict(s))
-
-
-PAPER_STAGES = (Stage(8, 200_000, 1e-4, 1000), Stage(16, 100_000, 1e-4), Stage(32, 50_000, 1e-4),
-                Stage(64, 50_000, 1e-4))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,15 +112,11 @@ def optimizer(clip_norm: float, b1: float = 0.9, b2: float = 0.999, eps: float =
 
 
 def build_models(unet_config, vae_config, seed: int):
-  """(unet, vae) NNX modules; parameters do not depend on N."""
-  lib = model_lib()
-  make_unet = lambda: lib.MultiviewUNet(unet_config, rngs=nnx.Rngs(seed))
-  make_vae = lambda: lib.KLAutoencoder(vae_config, rngs=nnx.Rngs(seed + 1))
-  host_init = getattr(lib, "host_init", None)
-  if host_init is None:  # flax's own init
-    return make_unet(), make_vae()
-  # numpy draws on the host: eager flax init compiles one program per shape.
-  return host_init(make_unet, seed), host_init(make_vae, seed + 1)
+  """(unet, vae) NNX modules; parameters do not depend on N. Parameters are drawn
+  on the host by numpy: eager flax init compiles one program per shape."""
+  unet = unet_lib.host_init(lambda: unet_lib.MultiviewUNet(unet_config, rngs=nnx.Rngs(seed)), seed)
+  vae = unet_lib.host_init(lambda: vae_lib.KLAutoencoder(vae_config, rngs=nnx.Rngs(seed + 1)), seed + 1)
+  return unet, vae
 
 
 def split_params(model):
@@ -218,11 +180,10 @@ class StepFns:
     """One VAE update on the batch's inputs and targets as single images."""
     images = jnp.concatenate([batch["inputs"], batch["targets"]], axis=1)
     images = images.reshape((-1,) + images.shape[2:])
-    lib = model_lib()
 
     def loss_fn(params):
       vae = nnx.merge(self.vae_graph, params, self.vae_rest)
-      return lib.vae_loss(vae, images, rng, kl_weight=self.kl_weight, lpips_fn=self.vae_lpips_fn(),
+      return losses_lib.vae_loss(vae, images, rng, kl_weight=self.kl_weight, lpips_fn=self.vae_lpips_fn(),
                           lpips_weight=self.vae_lpips_weight)
 
     (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["vae"]["params"])
@@ -240,7 +201,7 @@ class StepFns:
 
     def loss_fn(decoder):
       model = nnx.merge(self.vae_graph, dict(vae["ema"], decoder=decoder), self.vae_rest)
-      return model_lib().decoder_loss(model, images)
+      return losses_lib.decoder_loss(model, images)
 
     (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(vae["params"]["decoder"])
     all_grads = dict(jax.tree.map(jnp.zeros_like, vae["params"]), decoder=grads)
@@ -258,16 +219,10 @@ class StepFns:
     return dict(cond, target_latents=conditioning.encode_latents(vae, batch["targets"], latent_scale))
 
   def unet_update(self, unet_part, latent_batch, rng, lr, step):
-    lib = model_lib()
-    kwargs = {}
-    if "compute_dtype" in inspect.signature(lib.diffusion_loss).parameters:
-      kwargs["compute_dtype"] = self.compute_dtype
-    if self.residual_latents:
-      kwargs["residual"] = True
-
     def loss_fn(params):
       unet = nnx.merge(self.unet_graph, params, self.unet_rest)
-      return lib.diffusion_loss(unet, latent_batch, rng, self.schedule, drop_prob=self.drop_prob, **kwargs)
+      return losses_lib.diffusion_loss(unet, latent_batch, rng, self.schedule, drop_prob=self.drop_prob,
+                                       compute_dtype=self.compute_dtype, residual=self.residual_latents)
 
     (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(unet_part["params"])
     part = apply_update(unet_part, grads, self.unet_tx, lr, self.ema_decay, step)
@@ -307,32 +262,6 @@ def measure_latent_scale(fns: StepFns, vae_params, batches) -> float:
 
 
 # ----------------------------------------------------------------------------- run
-
-
-class _StopFlag:
-  """Set by SIGTERM; the loop checks it between steps."""
-
-  def __init__(self):
-    self.requested = False
-    self._previous = None
-
-  def install(self):
-    self._previous = signal.signal(signal.SIGTERM, self._handle)
-
-  def _handle(self, signum, frame):
-    self.requested = True
-
-  def uninstall(self):
-    if self._previous is not None:
-      signal.signal(signal.SIGTERM, self._previous)
-
-  def agreed(self) -> bool:
-    """True on every host if any host was asked to stop."""
-    if jax.process_count() == 1:
-      return self.requested
-    from jax.experimental import multihost_utils
-    flags = multihost_utils.process_allgather(np.array([self.requested], np.int32))
-    return bool(np.any(flags))
 
 
 class CsvLog:
@@ -468,6 +397,27 @@ def plot_loss(csv_path: Path, png_path: Path) -> None:
   plt.close(fig)
 
 
+@dataclasses.dataclass
+class _Run:
+  """A run once set up (`_setup`): what resuming it (`_resume`) and its stage loop
+  (`_stage_loop`) need."""
+  out: Path
+  plan: Plan
+  decoder_k: int | None  # index of the decoder fine-tuning stage, if any
+  mesh: object
+  iterator: data_lib.SceneBatchIterator
+  fns: StepFns
+  state: dict  # the initial state (host), laid out on the mesh by _resume
+  shardings: object
+  checkpointer: ckpt_lib.Checkpointer
+  seed: int
+  batch_size: int
+  latent_scale_batches: int
+  progress: bool
+  end: int  # the last global step this call trains (plan end or stop_at_step)
+  record_fields: dict  # the record's entries fixed for the run (configs, options)
+
+
 @gin.configurable(denylist=["out"])
 def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, batch_size: int = 8,
           image_size: int = 32, seed: int = 0, ema_decay: float = 0.999, clip_norm: float = 1.0,
@@ -503,10 +453,59 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
     `heldout_frames` views every `heldout_every` denoiser steps and at each stage end
     (HeldoutScorer: heldout.csv, heldout.png). Single-process runs only.
   """
-  lib = model_lib()
+  run = _setup(out, dataset=dataset, stages=stages, vae_stage=vae_stage, batch_size=batch_size,
+               image_size=image_size, seed=seed, ema_decay=ema_decay, clip_norm=clip_norm,
+               kl_weight=kl_weight, vae_lpips_weight=vae_lpips_weight, vae_lpips_net=vae_lpips_net,
+               drop_prob=drop_prob, compute_dtype=compute_dtype, num_devices=num_devices, fsdp=fsdp,
+               checkpoint_every=checkpoint_every, max_to_keep=max_to_keep,
+               async_checkpoints=async_checkpoints, unet_config=unet_config, vae_config=vae_config,
+               latent_scale_batches=latent_scale_batches, progress=progress, stop_at_step=stop_at_step,
+               decoder_stage=decoder_stage, color_transfer_inputs=color_transfer_inputs,
+               residual_latents=residual_latents)
+  state, record, start = _resume(run)
+  out, mesh = run.out, run.mesh
+  stop = StopFlag()
+  stop.install()
+  log = LossLog(out / "loss.csv", start)
+  scorer = None
+  try:
+    if heldout is not None and heldout_every > 0:
+      if jax.process_count() > 1:
+        _log("held-out scoring runs in single-process runs only; skipped")
+      else:
+        scorer = HeldoutScorer(out, heldout, every=heldout_every, frames=heldout_frames,
+                               max_scenes=heldout_scenes, image_size=image_size,
+                               sampler_steps=heldout_sampler_steps, resume_step=start,
+                               color_transfer=color_transfer_inputs, residual=residual_latents)
+    state, record, step, loss, stopped = _stage_loop(run, state, record, start, stop, log, scorer)
+  finally:
+    stop.uninstall()
+    log.close()
+    if scorer is not None:
+      scorer.close()
+    run.checkpointer.close()
+  latent_scale = record.get("latent_scale")
+  if jax.process_index() == 0:
+    (out / "config_operative.gin").write_text(gin.operative_config_str())
+    plot_loss(out / "loss.csv", out / "loss.png")
+    summary = {"step": step, "stage": record["stage"], "loss": loss, "stopped": stopped,
+               "mesh": dict(mesh.shape), "latent_scale": latent_scale}
+    (out / "run.json").write_text(json.dumps(summary, indent=1))
+  return {"step": step, "stage": record["stage"], "loss": loss, "stopped": stopped,
+          "state": state, "latent_scale": latent_scale, "mesh": mesh}
+
+
+def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema_decay, clip_norm,
+           kl_weight, vae_lpips_weight, vae_lpips_net, drop_prob, compute_dtype, num_devices, fsdp,
+           checkpoint_every, max_to_keep, async_checkpoints, unet_config, vae_config,
+           latent_scale_batches, progress, stop_at_step, decoder_stage, color_transfer_inputs,
+           residual_latents) -> _Run:
+  """Checks the arguments and reads the dataset (before anything is written), then makes
+  the run folder, mesh, data iterator, models, initial state, step functions and
+  checkpointer. Arguments: train's."""
   out = Path(out)
-  unet_config = unet_config or lib.UNetConfig()
-  vae_config = vae_config or lib.VAEConfig()
+  unet_config = unet_config or unet_lib.UNetConfig()
+  vae_config = vae_config or vae_lib.VAEConfig()
   vae_stage = as_stage(dict({"frames": 1, "steps": 0, "lr": 1e-4}, **(vae_stage or {})))
   tail = (as_stage(dict({"frames": 1}, **decoder_stage)),) if decoder_stage and decoder_stage.get("steps") else ()
   plan = Plan((vae_stage,) + tuple(as_stage(s) for s in stages) + tail)
@@ -545,121 +544,105 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
   vae_tx, unet_tx = optimizer(clip_norm), optimizer(clip_norm)
   state = {"vae": init_part(vae_params, vae_tx), "unet": init_part(unet_params, unet_tx),
            "step": jnp.zeros((), jnp.int32)}
-  shardings = mesh_lib.state_shardings(mesh, state)
   fns = StepFns(unet_graph, unet_rest, vae_graph, vae_rest, vae_tx, unet_tx,
-                lib.NoiseSchedule(), ema_decay, kl_weight, drop_prob, dtype,
+                schedule_lib.NoiseSchedule(), ema_decay, kl_weight, drop_prob, dtype,
                 vae_lpips_weight=float(vae_lpips_weight), vae_lpips_net=vae_lpips_net,
                 vae_lpips_params=lpips_params, denoiser_start=vae_stage.steps,
                 residual_latents=bool(residual_latents))
-
   checkpointer = ckpt_lib.Checkpointer(out / "checkpoints", save_every=checkpoint_every,
                                        max_to_keep=max_to_keep, use_async=async_checkpoints)
-  record = {"stage": 0, "latent_scale": None, "data": iterator.state()}
-  start = checkpointer.latest_step()
-  if start is not None:
-    state, record = checkpointer.restore(start, ckpt_lib.abstract_like(state, shardings))
-    iterator.restore(record["data"])
-    _log(f"resumed from step {start} (stage {record['stage']}) on a mesh of {dict(mesh.shape)}")
-  else:
-    state = jax.device_put(state, shardings)
-    start = 0
-  latent_scale = record.get("latent_scale")
-
-  stop = _StopFlag()
-  stop.install()
-  log = LossLog(out / "loss.csv", start)
-  train_seconds = log.train_seconds()
-  scorer = None
-  if heldout is not None and heldout_every > 0:
-    if jax.process_count() > 1:
-      _log("held-out scoring runs in single-process runs only; skipped")
-    else:
-      scorer = HeldoutScorer(out, heldout, every=heldout_every, frames=heldout_frames,
-                             max_scenes=heldout_scenes, image_size=image_size,
-                             sampler_steps=heldout_sampler_steps, resume_step=start,
-                             color_transfer=color_transfer_inputs, residual=residual_latents)
-  step, loss, stopped = start, float("nan"), None
   end = plan.total_steps if stop_at_step is None else min(plan.total_steps, stop_at_step)
-  try:
-    for k, (stage_start, stage) in enumerate(zip(plan.starts, plan.stages)):
-      stage_end = min(stage_start + stage.steps, end)
-      if step >= stage_end:
-        continue
-      iterator.set_frames(stage.frames)
-      if k >= 1 and latent_scale is None:
-        latent_scale = _measure_scale(fns, state, iterator, mesh, batch_size, latent_scale_batches)
-        _log(f"latent scale measured on data: {latent_scale:.4f}")
-      batch = mesh_lib.global_batch(mesh, iterator.next_local(), batch_size)
-      if k == 0:
-        fn = jit_step(fns.vae_step, mesh, shardings, batch, 2)
-        extra = ()
-      elif k == decoder_k:
-        fn = jit_step(fns.decoder_step, mesh, shardings, batch, 3)
-        extra = None  # the stage step, per step below
-      else:
-        fn = jit_step(fns.denoiser_step, mesh, shardings, batch, 3)
-        extra = (jnp.float32(latent_scale),)
-      bar = _progress(progress, stage_start, stage_end, step, k, stage, decoder_k)
-      while True:
-        t0 = time.perf_counter()
-        lr = stage.learning_rate(step - stage_start)
-        step_extra = (jnp.int32(step - stage_start),) if extra is None else extra
-        state, metrics = fn(state, batch, step_rng(seed, step), jnp.float32(lr), *step_extra)
-        loss = float(metrics["loss"])
-        if not np.isfinite(loss):
-          raise FloatingPointError(f"non-finite loss {loss} at step {step} (stage {k})")
-        step += 1
-        seconds = time.perf_counter() - t0
-        train_seconds += seconds
-        log.write(step=step, stage=k, frames=stage.frames, loss=f"{loss:.6g}",
-                  grad_norm=f"{float(metrics['grad_norm']):.6g}", lr=f"{lr:.6g}",
-                  seconds=f"{seconds:.4f}")
-        postfix = {"loss": f"{loss:.4f}"}
-        if scorer is not None and k >= 1 and scorer.due(step - stage_start, stage_end - stage_start):
-          held = scorer.score(fns, state, latent_scale, step=step, stage=k, frames=stage.frames,
-                              train_seconds=train_seconds)
-          postfix["heldout_psnr"] = f"{held:.2f}"
-          if bar is None:
-            _log(f"step {step}: held-out PSNR {held:.2f} dB")
-        if bar is not None:
-          bar.update(1)
-          bar.set_postfix(**postfix)
-        # "frames": the last denoiser stage's N (the CLI's default group size), also after
-        # the decoder stage, whose batches are single views.
-        frames = stage.frames if 0 < k != decoder_k else record.get("frames", stage.frames)
-        record = {"stage": k, "latent_scale": latent_scale, "data": iterator.state(),
-                  "frames": frames, "unet_config": _config_dict(unet_config),
-                  "vae_config": _config_dict(vae_config), "image_size": image_size,
-                  "color_transfer_inputs": bool(color_transfer_inputs),
-                  "residual_latents": bool(residual_latents)}
-        if stop.agreed():
-          checkpointer.save(step, state, record, force=True)
-          checkpointer.wait()
-          stopped = "SIGTERM"
-          _log(f"SIGTERM: wrote checkpoint at step {step}; exiting")
-          break
-        checkpointer.save(step, state, record, force=step == stage_end)
-        if step >= stage_end:
-          break
-        batch = mesh_lib.global_batch(mesh, iterator.next_local(), batch_size)
+  record_fields = {"unet_config": _config_dict(unet_config), "vae_config": _config_dict(vae_config),
+                   "image_size": image_size, "color_transfer_inputs": bool(color_transfer_inputs),
+                   "residual_latents": bool(residual_latents)}
+  return _Run(out, plan, decoder_k, mesh, iterator, fns, state, mesh_lib.state_shardings(mesh, state),
+              checkpointer, seed, batch_size, latent_scale_batches, progress, end, record_fields)
+
+
+def _resume(run: _Run):
+  """(state on the mesh, record, start step): from the latest checkpoint (re-laid out on
+  this run's mesh, the data iterator restored), or the initial state at step 0."""
+  record = {"stage": 0, "latent_scale": None, "data": run.iterator.state()}
+  start = run.checkpointer.latest_step()
+  if start is None:
+    return jax.device_put(run.state, run.shardings), record, 0
+  state, record = run.checkpointer.restore(start, ckpt_lib.abstract_like(run.state, run.shardings))
+  run.iterator.restore(record["data"])
+  _log(f"resumed from step {start} (stage {record['stage']}) on a mesh of {dict(run.mesh.shape)}")
+  return state, record, start
+
+
+def _stage_loop(run: _Run, state, record, start: int, stop: StopFlag, log: LossLog, scorer):
+  """Trains from `start` to run.end stage by stage (one jitted step per stage: the batch
+  shape changes), logging and checkpointing each step; a SIGTERM agreed by all processes
+  checkpoints the step done and stops. Returns (state, record, step, loss, stopped)."""
+  plan, mesh, iterator, fns, seed = run.plan, run.mesh, run.iterator, run.fns, run.seed
+  latent_scale = record.get("latent_scale")
+  train_seconds = log.train_seconds()
+  step, loss, stopped = start, float("nan"), None
+  for k, (stage_start, stage) in enumerate(zip(plan.starts, plan.stages)):
+    stage_end = min(stage_start + stage.steps, run.end)
+    if step >= stage_end:
+      continue
+    iterator.set_frames(stage.frames)
+    if k >= 1 and latent_scale is None:
+      latent_scale = _measure_scale(fns, state, iterator, mesh, run.batch_size, run.latent_scale_batches)
+      _log(f"latent scale measured on data: {latent_scale:.4f}")
+    batch = mesh_lib.global_batch(mesh, iterator.next_local(), run.batch_size)
+    if k == 0:
+      fn = jit_step(fns.vae_step, mesh, run.shardings, batch, 2)
+      extra = ()
+    elif k == run.decoder_k:
+      fn = jit_step(fns.decoder_step, mesh, run.shardings, batch, 3)
+      extra = None  # the stage step, per step below
+    else:
+      fn = jit_step(fns.denoiser_step, mesh, run.shardings, batch, 3)
+      extra = (jnp.float32(latent_scale),)
+    bar = _progress(run.progress, stage_start, stage_end, step, k, stage, run.decoder_k)
+    while True:
+      t0 = time.perf_counter()
+      lr = stage.learning_rate(step - stage_start)
+      step_extra = (jnp.int32(step - stage_start),) if extra is None else extra
+      state, metrics = fn(state, batch, step_rng(seed, step), jnp.float32(lr), *step_extra)
+      loss = float(metrics["loss"])
+      if not np.isfinite(loss):
+        raise FloatingPointError(f"non-finite loss {loss} at step {step} (stage {k})")
+      step += 1
+      seconds = time.perf_counter() - t0
+      train_seconds += seconds
+      log.write(step=step, stage=k, frames=stage.frames, loss=f"{loss:.6g}",
+                grad_norm=f"{float(metrics['grad_norm']):.6g}", lr=f"{lr:.6g}",
+                seconds=f"{seconds:.4f}")
+      postfix = {"loss": f"{loss:.4f}"}
+      if scorer is not None and k >= 1 and scorer.due(step - stage_start, stage_end - stage_start):
+        held = scorer.score(fns, state, latent_scale, step=step, stage=k, frames=stage.frames,
+                            train_seconds=train_seconds)
+        postfix["heldout_psnr"] = f"{held:.2f}"
+        if bar is None:
+          _log(f"step {step}: held-out PSNR {held:.2f} dB")
       if bar is not None:
-        bar.close()
-      if stopped:
+        bar.update(1)
+        bar.set_postfix(**postfix)
+      # "frames": the last denoiser stage's N (the CLI's default group size), also after
+      # the decoder stage, whose batches are single views.
+      frames = stage.frames if 0 < k != run.decoder_k else record.get("frames", stage.frames)
+      record = {"stage": k, "latent_scale": latent_scale, "data": iterator.state(),
+                "frames": frames, **run.record_fields}
+      if stop.agreed():
+        run.checkpointer.save(step, state, record, force=True)
+        run.checkpointer.wait()
+        stopped = "SIGTERM"
+        _log(f"SIGTERM: wrote checkpoint at step {step}; exiting")
         break
-  finally:
-    stop.uninstall()
-    log.close()
-    if scorer is not None:
-      scorer.close()
-    checkpointer.close()
-  if jax.process_index() == 0:
-    (out / "config_operative.gin").write_text(gin.operative_config_str())
-    plot_loss(out / "loss.csv", out / "loss.png")
-    summary = {"step": step, "stage": record["stage"], "loss": loss, "stopped": stopped,
-               "mesh": dict(mesh.shape), "latent_scale": latent_scale}
-    (out / "run.json").write_text(json.dumps(summary, indent=1))
-  return {"step": step, "stage": record["stage"], "loss": loss, "stopped": stopped,
-          "state": state, "latent_scale": latent_scale, "mesh": mesh}
+      run.checkpointer.save(step, state, record, force=step == stage_end)
+      if step >= stage_end:
+        break
+      batch = mesh_lib.global_batch(mesh, iterator.next_local(), run.batch_size)
+    if bar is not None:
+      bar.close()
+    if stopped:
+      break
+  return state, record, step, loss, stopped
 
 
 def _measure_scale(fns, state, iterator, mesh, batch_size, num_batches):
@@ -709,7 +692,6 @@ def _main(args) -> int:
   from eval.gin_files import parse_gin
   if args.coordinator:
     jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
-  model_lib()  # registers the model's gin configurables (UNetConfig, VAEConfig, NoiseSchedule)
   parse_gin(args.gin_configs, args.gin_bindings, bindings_flag="--gin_bindings")
   from eval.errors import InputError
   try:
