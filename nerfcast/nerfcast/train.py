@@ -455,7 +455,7 @@ def _train(scene_dir, run_dir, image_set, progress, stop: StopFlag) -> dict:
   if stopped:  # SIGTERM: checkpointed; the next start resumes from it (no final eval)
     trainer.clocks["wall_seconds"] = time.perf_counter() - wall_start
     trainer.save()
-    log.info("SIGTERM: wrote checkpoint at step %d; exiting", trainer.step)
+    log.warning("SIGTERM: wrote checkpoint at step %d; exiting", trainer.step)  # shown at any log level
     return {}
   final_metrics = record(final=True)
   trainer.save()

@@ -30,7 +30,8 @@ def dataset(tmp_path_factory):
 
 # The VAE stage and one denoiser stage (stage transitions are the single-process tests'):
 # three programs to compile, on the 1-device mesh (shared with test_train's runs) and on
-# the two processes' mesh, which process 0 compiles and hands to process 1.
+# the two processes' mesh. (jax_share_binary_between_hosts, process 0 compiling for both,
+# hung here: both processes waited.)
 RUN = dict(relight_tiny.TINY_RUN, stages=relight_tiny.TINY_RUN["stages"][:1])
 STEPS = RUN["vae_stage"]["steps"] + RUN["stages"][0]["steps"]
 
@@ -39,7 +40,7 @@ def test_two_processes_match_one_device(dataset, tmp_path):
   ref = train.train(tmp_path / "one", dataset=dataset, num_devices=1, **RUN)
   out = tmp_path / "multi"
   port = free_port()
-  env = dict(os.environ, JAX_NUM_CPU_DEVICES="4", JAX_SHARE_BINARY_BETWEEN_HOSTS="true")
+  env = dict(os.environ, JAX_NUM_CPU_DEVICES="4")
   procs = [subprocess.Popen(
       [sys.executable, "-m", "relight.train", "--out", str(out),
        "--coordinator", f"127.0.0.1:{port}", "--num_processes", "2", "--process_id", str(i),
