@@ -240,7 +240,7 @@ class RayBatches:
     flat["rgb"] = split.rgb.reshape(-1, 3)
     if split.mask is not None:
       flat["mask"] = split.mask.reshape(-1)
-    if getattr(data, "hull", None) is not None:  # rays outside the hull have nothing to learn
+    if data.hull is not None:  # rays outside the hull have nothing to learn
       keep = flat["far"][:, 0] > flat["near"][:, 0]
       flat = {k: np.ascontiguousarray(v[keep]) for k, v in flat.items()}
     self.arrays = flat

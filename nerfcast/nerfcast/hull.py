@@ -27,32 +27,24 @@ def _voxel_centres(box_min, box_max, resolution: int) -> np.ndarray:
   return np.stack(np.meshgrid(*axes, indexing="ij"), -1)
 
 
+def _dilate(mask: np.ndarray) -> np.ndarray:
+  """Binary dilation of an n-d bool array by the 3^n cube (one voxel or pixel, diagonals too)."""
+  padded = np.pad(mask, 1)
+  out = np.zeros_like(mask)
+  for offset in np.ndindex(*(3,) * mask.ndim):
+    out |= padded[tuple(slice(o, o + n) for o, n in zip(offset, mask.shape))]
+  return out
+
+
 def _pixel_distance(mask: np.ndarray, cap: int) -> np.ndarray:
   """Chessboard distance in pixels from each pixel of [H, W] bool to the mask (capped at `cap`)."""
   dist = np.where(mask, 0, cap).astype(np.int32)
   grown = mask.copy()
-  h, w = mask.shape
   for d in range(1, cap):
-    padded = np.pad(grown, 1)
-    nxt = grown.copy()
-    for dy in range(3):
-      for dx in range(3):
-        nxt |= padded[dy:dy + h, dx:dx + w]
+    nxt = _dilate(grown)
     dist[nxt & ~grown] = d
     grown = nxt
   return dist
-
-
-def _dilate3d(occ: np.ndarray) -> np.ndarray:
-  """Binary dilation of [R, R, R] by the 3x3x3 cube."""
-  padded = np.pad(occ, 1)
-  r = occ.shape
-  out = np.zeros_like(occ)
-  for dx in range(3):
-    for dy in range(3):
-      for dz in range(3):
-        out |= padded[dx:dx + r[0], dy:dy + r[1], dz:dz + r[2]]
-  return out
 
 
 def carve(masks, intrinsics, camera_to_world, box_min, box_max, resolution: int = 64,
@@ -91,7 +83,7 @@ def hull_intervals(occupancy, box_min, box_max, origins, directions, near, far,
   # occupied voxel, even at a corner: the grown block holds a ball of one voxel
   # around each of its points, so the ray spends over a voxel in it (more than a
   # march step), on both sides of every occupied point it crosses.
-  occ = _dilate3d(np.asarray(occupancy, bool))
+  occ = _dilate(np.asarray(occupancy, bool))
   res = np.asarray(occ.shape)
   lo, hi = np.asarray(box_min, np.float64), np.asarray(box_max, np.float64)
   cell = (hi - lo) / res
