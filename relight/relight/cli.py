@@ -235,7 +235,8 @@ def _relight_group(model: LoadedModel, inputs, c2w, intrinsics, *, steps, guidan
   relit = conditioning.relit_images(model.unet, model.vae, model.latent_scale, inputs[None], c2w[None],
                                     intrinsics[None], steps=steps, guidance=guidance, sampler=sampler,
                                     rng=rng, schedule=schedule_lib.NoiseSchedule(),
-                                    residual=bool(model.record.get("residual_latents")))
+                                    residual=bool(model.record.get("residual_latents")),
+                                    pixel_residual=bool(model.record.get("pixel_residual")))
   return np.asarray(relit[0])
 
 

@@ -43,29 +43,47 @@ def build(vae, inputs, camera_to_world, intrinsics, latent_scale):
 
 
 def relit_images(unet, vae, latent_scale, inputs, camera_to_world, intrinsics, *, steps, guidance,
-                 sampler, rng, schedule, residual=False):
+                 sampler, rng, schedule, residual=False, pixel_residual=False):
   """Relights B groups: inputs [B, N, H, W, 3] in [-1, 1] (view 0 the reference) ->
   [B, N, H, W, 3] in [-1, 1], every view lit like view 0 (the reference's own output
   is the model's too; callers keep the reference's pixels).
 
   residual: the model diffuses relit - cond latents (losses.diffusion_loss's residual):
   the sample is added to the conditioning latents before decoding.
+  pixel_residual (with residual): the relit images are the inputs plus what the sample
+  changes in pixels, inputs + decode(cond + z) - decode(cond) (`compose`).
   """
   cond = _build_jit(vae, jnp.asarray(inputs), jnp.asarray(camera_to_world, jnp.float32),
                     jnp.asarray(intrinsics, jnp.float32), jnp.float32(latent_scale))
   z = sampling.sample(unet, cond["cond_latents"], cond["raymaps"], cond["reference_map"],
                       sampler=sampler, steps=steps, guidance_scale=guidance, rng=rng,
                       schedule=schedule)
-  if residual:
-    z = z + cond["cond_latents"]
-  return _decode_jit(vae, z, jnp.float32(latent_scale))
+  return _compose_jit(vae, z, cond["cond_latents"], jnp.asarray(inputs, jnp.float32),
+                      jnp.float32(latent_scale), residual=bool(residual), pixel_residual=bool(pixel_residual))
 
 
-def _decode(vae, z, latent_scale):
+def decode(vae, z, latent_scale):
+  """Scaled latents [B, N, h, w, C] -> images [B, N, H, W, 3] (unclipped)."""
   b, n = z.shape[:2]
   x = vae.decode(z.reshape((-1,) + z.shape[2:]) / latent_scale)
-  return jnp.clip(x, -1.0, 1.0).reshape((b, n) + x.shape[1:])
+  return x.reshape((b, n) + x.shape[1:])
+
+
+def compose(vae, z, cond_latents, inputs, latent_scale, *, residual, pixel_residual):
+  """The relit images [B, N, H, W, 3] in [-1, 1] of a sample z (or an x0 prediction).
+
+  residual: z is relit - cond latents. pixel_residual: the inputs plus the change the
+  sample makes in pixels, inputs + decode(cond + z) - decode(cond): the VAE's round-trip
+  error on what relighting leaves alone (texture, edges; about 24 dB on matte objects at
+  16x16x8 latents) cancels, and a sample of zeros returns the inputs exactly.
+  """
+  if not residual:
+    return jnp.clip(decode(vae, z, latent_scale), -1.0, 1.0)
+  relit = decode(vae, z + cond_latents, latent_scale)
+  if pixel_residual:
+    relit = inputs.astype(relit.dtype) + relit - jax.lax.stop_gradient(decode(vae, cond_latents, latent_scale))
+  return jnp.clip(relit, -1.0, 1.0)
 
 
 _build_jit = nnx.jit(build)
-_decode_jit = nnx.jit(_decode)
+_compose_jit = nnx.jit(compose, static_argnames=("residual", "pixel_residual"))

@@ -6,14 +6,16 @@ of (module, batch, rng), ready for `nnx.value_and_grad(..., has_aux=True)`.
 import jax
 import jax.numpy as jnp
 
+from relight import conditioning
 from relight import vae as vae_lib
 
 BATCH_KEYS = ("target_latents", "cond_latents", "raymaps", "reference_map")
 
 
 def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, reference_weight=0.0,
-                   compute_dtype=jnp.float32, residual=False):
-  """MSE on the schedule's target (epsilon or v) over all views.
+                   compute_dtype=jnp.float32, residual=False, max_noise_fraction=0.0,
+                   pixel_loss=None):
+  """MSE on the schedule's target (epsilon or v) over all views (+ an optional pixel term).
 
   Args:
     unet: MultiviewUNet.
@@ -30,8 +32,16 @@ def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, reference_weight=0.
       the sampler's result is then added to the conditioning latents
       (relight.conditioning.relit_images). A model that has learned nothing returns its
       input instead of the data set's mean image.
+    max_noise_fraction: probability per scene of t = 1 exactly (pure noise under the
+      zero-terminal-SNR schedule), where a few-step sampler makes its first and most
+      consequential prediction; the rest of the scenes draw t uniformly.
+    pixel_loss: optional {"vae", "latent_scale", "inputs", "targets", "weight",
+      "pixel_residual"}: adds weight * MSE, over the non-reference views, between the
+      images the x0 prediction decodes to (relight.conditioning.compose, as the
+      sampler's result is composed) and the target images [B, N, H, W, 3] in [-1, 1];
+      the decoder is fixed (no gradient to the VAE).
   Returns:
-    loss, stats {"loss", "mse_nonref", "mse_ref", "drop_fraction"}.
+    loss, stats {"loss", "mse_nonref", "mse_ref", "drop_fraction"} (+ "pixel_mse").
   """
   missing = [k for k in BATCH_KEYS if k not in batch]
   if missing:
@@ -41,7 +51,10 @@ def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, reference_weight=0.
     x0 = x0 - batch["cond_latents"].astype(jnp.float32)
   b, n = x0.shape[:2]
   k_t, k_eps, k_drop = jax.random.split(rng, 3)
+  k_t, k_max = jax.random.split(k_t)
   t = 1.0 - jax.random.uniform(k_t, (b,))  # (0, 1]: never the noise-free end
+  if max_noise_fraction:
+    t = jnp.where(jax.random.bernoulli(k_max, max_noise_fraction, (b,)), 1.0, t)
   eps = jax.random.normal(k_eps, x0.shape)
   drop = jax.random.bernoulli(k_drop, drop_prob, (b,))
   alpha, sigma = schedule.alpha_sigma(t, num_views=n)
@@ -55,8 +68,21 @@ def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, reference_weight=0.
   weights = jnp.where(is_ref, reference_weight, 1.0)
   loss = jnp.sum(per_view * weights) / jnp.maximum(jnp.sum(weights), 1e-8)
   mean_over = lambda m: jnp.sum(per_view * m) / jnp.maximum(jnp.sum(m), 1.0)
-  stats = {"loss": loss, "mse_nonref": mean_over(~is_ref), "mse_ref": mean_over(is_ref),
+  stats = {"mse_nonref": mean_over(~is_ref), "mse_ref": mean_over(is_ref),
            "drop_fraction": jnp.mean(drop.astype(jnp.float32))}
+  if pixel_loss is not None:
+    x0_pred, _ = schedule.to_x0_eps(pred.astype(jnp.float32), x_t, alpha, sigma)
+    vae = pixel_loss["vae"]
+    images = conditioning.compose(vae, x0_pred, batch["cond_latents"].astype(jnp.float32),
+                                  pixel_loss["inputs"], pixel_loss["latent_scale"], residual=residual,
+                                  pixel_residual=pixel_loss.get("pixel_residual", False))
+    targets = pixel_loss["targets"].astype(jnp.float32)
+    pixel_view = jnp.mean(jnp.square(images - targets), axis=(2, 3, 4))  # [B, N]
+    nonref = (~is_ref).astype(jnp.float32)
+    pixel_mse = jnp.sum(pixel_view * nonref) / jnp.maximum(jnp.sum(nonref), 1.0)
+    loss = loss + pixel_loss["weight"] * pixel_mse
+    stats["pixel_mse"] = pixel_mse
+  stats["loss"] = loss
   return loss, stats
 
 

@@ -166,6 +166,9 @@ class StepFns:
   vae_lpips_params: object = None
   denoiser_start: int = 0  # global step of the first denoiser step (the VAE stage's length)
   residual_latents: bool = False  # diffuse target - cond latents (losses.diffusion_loss)
+  max_noise_fraction: float = 0.0  # scenes trained at t = 1 (losses.diffusion_loss)
+  pixel_loss_weight: float = 0.0   # the decoded x0 prediction's image MSE (losses.diffusion_loss)
+  pixel_residual: bool = False     # compose relit images in pixels (conditioning.compose)
 
   def vae_lpips_fn(self):
     """(recon, images) in [-1, 1] -> [B] LPIPS, or None when the term is off."""
@@ -218,11 +221,12 @@ class StepFns:
                               latent_scale)
     return dict(cond, target_latents=conditioning.encode_latents(vae, batch["targets"], latent_scale))
 
-  def unet_update(self, unet_part, latent_batch, rng, lr, step):
+  def unet_update(self, unet_part, latent_batch, rng, lr, step, pixel_loss=None):
     def loss_fn(params):
       unet = nnx.merge(self.unet_graph, params, self.unet_rest)
       return losses_lib.diffusion_loss(unet, latent_batch, rng, self.schedule, drop_prob=self.drop_prob,
-                                       compute_dtype=self.compute_dtype, residual=self.residual_latents)
+                                       compute_dtype=self.compute_dtype, residual=self.residual_latents,
+                                       max_noise_fraction=self.max_noise_fraction, pixel_loss=pixel_loss)
 
     (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(unet_part["params"])
     part = apply_update(unet_part, grads, self.unet_tx, lr, self.ema_decay, step)
@@ -230,10 +234,17 @@ class StepFns:
 
   def denoiser_step(self, state, batch, rng, lr, latent_scale):
     latent_batch = self.encode(state["vae"]["ema"], batch, latent_scale)
+    pixel_loss = None
+    if self.pixel_loss_weight:
+      vae = nnx.merge(self.vae_graph, jax.lax.stop_gradient(state["vae"]["ema"]), self.vae_rest)
+      pixel_loss = {"vae": vae, "latent_scale": latent_scale, "inputs": batch["inputs"],
+                    "targets": batch["targets"], "weight": self.pixel_loss_weight,
+                    "pixel_residual": self.pixel_residual}
     # The UNet's EMA warms up from its own first step, not from the VAE stage's start: with
     # the global step its warm-up was long over, and the EMA kept e^(-s/1000) of the random
     # init s steps into the denoiser (a third after 1,000 steps at decay 0.999).
-    part, metrics = self.unet_update(state["unet"], latent_batch, rng, lr, state["step"] - self.denoiser_start)
+    part, metrics = self.unet_update(state["unet"], latent_batch, rng, lr, state["step"] - self.denoiser_start,
+                                     pixel_loss)
     return dict(state, unet=part, step=state["step"] + 1), metrics
 
 
@@ -315,8 +326,10 @@ class HeldoutScorer:
   FIELDS = ("step", "stage", "frames", "train_seconds", "psnr", "identity_psnr", "color_transfer_psnr")
 
   def __init__(self, out: Path, dataset, *, every: int, frames: int, max_scenes: int, image_size: int,
-               sampler_steps: int, resume_step: int, color_transfer: bool = False, residual: bool = False):
+               sampler_steps: int, resume_step: int, color_transfer: bool = False, residual: bool = False,
+               pixel_residual: bool = False):
     self.every, self.sampler_steps, self.residual = int(every), int(sampler_steps), bool(residual)
+    self.pixel_residual = bool(pixel_residual)
     self.groups = heldout_lib.load_groups(dataset, frames=frames, image_size=image_size,
                                           max_scenes=max_scenes)
     g = self.groups  # what the model is conditioned on (the baselines below use the raw inputs)
@@ -338,7 +351,8 @@ class HeldoutScorer:
     g = self.groups
     relit = conditioning.relit_images(unet, vae, latent_scale, self.cond_inputs, g.camera_to_world, g.intrinsics,
                                       steps=self.sampler_steps, guidance=1.0, sampler="ddim",
-                                      rng=jax.random.key(0), schedule=fns.schedule, residual=self.residual)
+                                      rng=jax.random.key(0), schedule=fns.schedule, residual=self.residual,
+                                      pixel_residual=self.pixel_residual)
     value = float(heldout_lib.group_psnr(np.asarray(relit), g).mean())
     self.log.write(step=step, stage=stage, frames=frames, train_seconds=f"{train_seconds:.1f}",
                    psnr=f"{value:.3f}", identity_psnr=f"{self.baselines['identity']:.3f}",
@@ -416,6 +430,7 @@ class _Run:
   progress: bool
   end: int  # the last global step this call trains (plan end or stop_at_step)
   record_fields: dict  # the record's entries fixed for the run (configs, options)
+  init_from: Path | None = None  # the run a new run fine-tunes (train's init_from)
 
 
 @gin.configurable(denylist=["out"])
@@ -427,7 +442,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
           max_to_keep: int = 2, async_checkpoints: bool = True, unet_config=None,
           vae_config=None, latent_scale_batches: int = 2, progress: bool = True,
           stop_at_step: int | None = None, decoder_stage=None, color_transfer_inputs: bool = False,
-          residual_latents: bool = False,
+          residual_latents: bool = False, max_noise_fraction: float = 0.0,
+          pixel_loss_weight: float = 0.0, pixel_residual: bool = False, init_from=None,
           heldout=None, heldout_every: int = 0,
           heldout_frames: int = 4, heldout_scenes: int = 8, heldout_sampler_steps: int = 1) -> dict:
   """Trains (or resumes) a run in `out`; returns {"step", "stage", "loss", ...}.
@@ -445,6 +461,17 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
     record), so the network learns the shading rather than the global colour.
   residual_latents: the denoiser diffuses relit - input latents (losses.diffusion_loss's
     residual), recorded so that sampling adds the input back (relight.conditioning).
+  max_noise_fraction: fraction of scenes trained at t = 1, where the shipped 1-step sampler
+    makes its prediction (losses.diffusion_loss).
+  pixel_loss_weight: weight of the image MSE of the decoded x0 prediction (the VAE fixed),
+    next to the latent loss: the latent MSE weighs what the decoder turns into pixels
+    unevenly (losses.diffusion_loss).
+  pixel_residual: with residual_latents, relit images are composed in pixels, inputs +
+    decode(cond + z) - decode(cond) (relight.conditioning.compose), in training's pixel
+    term, the held-out scoring and the CLI (recorded).
+  init_from: another run's folder: a new run (no checkpoint of its own yet) starts from that
+    run's latest parameters, optimizer state, EMA and latent scale, at step 0 of this run's
+    plan (fine-tuning; give it no VAE stage). Its record names the run and step.
   decoder_stage: optional last stage {"steps", "lr", "frames"}: fine-tunes the VAE decoder
     alone on MSE (the encoder and so the denoiser's latents stay as they are), as SD's
     MSE-tuned decoder; it raises the VAE ceiling of the relit images.
@@ -461,7 +488,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
                async_checkpoints=async_checkpoints, unet_config=unet_config, vae_config=vae_config,
                latent_scale_batches=latent_scale_batches, progress=progress, stop_at_step=stop_at_step,
                decoder_stage=decoder_stage, color_transfer_inputs=color_transfer_inputs,
-               residual_latents=residual_latents)
+               residual_latents=residual_latents, max_noise_fraction=max_noise_fraction,
+               pixel_loss_weight=pixel_loss_weight, pixel_residual=pixel_residual, init_from=init_from)
   state, record, start = _resume(run)
   out, mesh = run.out, run.mesh
   stop = StopFlag()
@@ -476,7 +504,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
         scorer = HeldoutScorer(out, heldout, every=heldout_every, frames=heldout_frames,
                                max_scenes=heldout_scenes, image_size=image_size,
                                sampler_steps=heldout_sampler_steps, resume_step=start,
-                               color_transfer=color_transfer_inputs, residual=residual_latents)
+                               color_transfer=color_transfer_inputs, residual=residual_latents,
+                               pixel_residual=pixel_residual)
     state, record, step, loss, stopped = _stage_loop(run, state, record, start, stop, log, scorer)
   finally:
     stop.uninstall()
@@ -499,7 +528,8 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
            kl_weight, vae_lpips_weight, vae_lpips_net, drop_prob, compute_dtype, num_devices, fsdp,
            checkpoint_every, max_to_keep, async_checkpoints, unet_config, vae_config,
            latent_scale_batches, progress, stop_at_step, decoder_stage, color_transfer_inputs,
-           residual_latents) -> _Run:
+           residual_latents, max_noise_fraction=0.0, pixel_loss_weight=0.0, pixel_residual=False,
+           init_from=None) -> _Run:
   """Checks the arguments and reads the dataset (before anything is written), then makes
   the run folder, mesh, data iterator, models, initial state, step functions and
   checkpointer. Arguments: train's."""
@@ -522,6 +552,16 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
     from eval import lpips as lpips_lib
     lpips_params = jax.tree.map(jnp.asarray, lpips_lib.load_params(vae_lpips_net))
 
+  if not 0.0 <= max_noise_fraction <= 1.0:
+    raise ValueError(f"train.max_noise_fraction must be in [0, 1], got {max_noise_fraction}")
+  if pixel_loss_weight < 0:
+    raise ValueError(f"train.pixel_loss_weight must be >= 0, got {pixel_loss_weight}")
+  if pixel_residual and not residual_latents:
+    raise ValueError("train.pixel_residual needs train.residual_latents = True")
+  if init_from is not None and vae_stage.steps:
+    raise ValueError("train.init_from fine-tunes a trained run: give it no VAE stage (vae_stage steps 0)")
+  if init_from is not None and not (Path(init_from) / "checkpoints").is_dir():
+    raise FileNotFoundError(f"train.init_from: {init_from} is not a training run (no checkpoints/ folder)")
   paths = dataset if isinstance(dataset, (list, tuple)) else [dataset]
   scene_paths = [p for d in paths for p in data_lib.dataset_scene_paths(d)]  # before writing anything
   out.mkdir(parents=True, exist_ok=True)
@@ -548,15 +588,19 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
                 schedule_lib.NoiseSchedule(), ema_decay, kl_weight, drop_prob, dtype,
                 vae_lpips_weight=float(vae_lpips_weight), vae_lpips_net=vae_lpips_net,
                 vae_lpips_params=lpips_params, denoiser_start=vae_stage.steps,
-                residual_latents=bool(residual_latents))
+                residual_latents=bool(residual_latents), max_noise_fraction=float(max_noise_fraction),
+                pixel_loss_weight=float(pixel_loss_weight), pixel_residual=bool(pixel_residual))
   checkpointer = ckpt_lib.Checkpointer(out / "checkpoints", save_every=checkpoint_every,
                                        max_to_keep=max_to_keep, use_async=async_checkpoints)
   end = plan.total_steps if stop_at_step is None else min(plan.total_steps, stop_at_step)
   record_fields = {"unet_config": _config_dict(unet_config), "vae_config": _config_dict(vae_config),
                    "image_size": image_size, "color_transfer_inputs": bool(color_transfer_inputs),
-                   "residual_latents": bool(residual_latents)}
+                   "residual_latents": bool(residual_latents), "pixel_residual": bool(pixel_residual)}
+  if init_from is not None:
+    record_fields["init_from"] = str(Path(init_from).absolute())
   return _Run(out, plan, decoder_k, mesh, iterator, fns, state, mesh_lib.state_shardings(mesh, state),
-              checkpointer, seed, batch_size, latent_scale_batches, progress, end, record_fields)
+              checkpointer, seed, batch_size, latent_scale_batches, progress, end, record_fields,
+              None if init_from is None else Path(init_from))
 
 
 def _resume(run: _Run):
@@ -564,12 +608,36 @@ def _resume(run: _Run):
   this run's mesh, the data iterator restored), or the initial state at step 0."""
   record = {"stage": 0, "latent_scale": None, "data": run.iterator.state()}
   start = run.checkpointer.latest_step()
+  if start is None and run.init_from is not None:
+    return _init_from(run, record)
   if start is None:
     return jax.device_put(run.state, run.shardings), record, 0
   state, record = run.checkpointer.restore(start, ckpt_lib.abstract_like(run.state, run.shardings))
+  if "init_from_step" in record:
+    run.record_fields["init_from_step"] = record["init_from_step"]
   run.iterator.restore(record["data"])
   _log(f"resumed from step {start} (stage {record['stage']}) on a mesh of {dict(run.mesh.shape)}")
   return state, record, start
+
+
+def _init_from(run: _Run, record: dict):
+  """(state, record, 0) of a new run that fine-tunes `run.init_from`'s latest checkpoint:
+  its parameters, optimizer state and EMA (laid out on this run's mesh), step 0, and its
+  latent scale (the UNet was trained on latents of that scale)."""
+  source = ckpt_lib.Checkpointer(run.init_from / "checkpoints", save_every=1, use_async=False)
+  try:
+    step = source.latest_step()
+    if step is None:
+      raise FileNotFoundError(f"train.init_from: {run.init_from} has no checkpoint")
+    state, source_record = source.restore(step, ckpt_lib.abstract_like(run.state, run.shardings))
+  finally:
+    source.close()
+  if source_record.get("latent_scale") is None:
+    raise ValueError(f"train.init_from: {run.init_from} has not reached a denoiser stage (no latent scale)")
+  state = dict(state, step=jax.device_put(jnp.zeros((), jnp.int32), run.shardings["step"]))
+  run.record_fields["init_from_step"] = int(step)
+  _log(f"fine-tuning {run.init_from} from its step {step} (latent scale {source_record['latent_scale']:.4f})")
+  return state, dict(record, latent_scale=source_record["latent_scale"]), 0
 
 
 def _stage_loop(run: _Run, state, record, start: int, stop: StopFlag, log: LossLog, scorer):

@@ -144,6 +144,27 @@ def test_stage_transition_continues_params_and_optimizer(dataset, tmp_path):
   tree_close(after["vae"], before["vae"], rtol=0, atol=0)
 
 
+def test_init_from_starts_a_new_run_at_another_runs_weights(dataset, one_device_run, tmp_path):
+  """A fine-tuning run (init_from) begins at step 0 of its own plan from the source run's latest
+  parameters and latent scale: at learning rate 0 its parameters stay the source's exactly, and
+  its pixel-space options are recorded."""
+  source, result = one_device_run
+  want, want_record = relight_tiny.final_params(source, like=result["state"])
+  out = tmp_path / "ft"
+  run = dict(RUN, vae_stage={"steps": 0, "lr": 0.0, "frames": 1},
+             stages=[{"frames": 2, "steps": 2, "lr": 0.0}])
+  got = train.train(out, dataset=dataset, num_devices=1, init_from=source, residual_latents=True,
+                    pixel_residual=True, pixel_loss_weight=1.0, max_noise_fraction=0.5, **run)
+  got_state, got_record = relight_tiny.final_params(out, like=got["state"])
+  assert got["step"] == 2 and got_record["latent_scale"] == want_record["latent_scale"]
+  assert got_record["init_from"] == str(source.absolute()) and got_record["init_from_step"] == TOTAL
+  assert got_record["pixel_residual"] is True
+  tree_close(got_state["unet"]["params"], want["unet"]["params"], rtol=0, atol=0)
+  tree_close(got_state["vae"], want["vae"], rtol=0, atol=0)
+  with pytest.raises(ValueError, match="no VAE stage"):
+    train.train(tmp_path / "ft2", dataset=dataset, num_devices=1, init_from=source, **RUN)
+
+
 def test_denoiser_step_trains_guidance_by_masking_the_reference(dataset, one_device_run):
   # CFG training: a scene whose reference is dropped sees nothing of the reference view
   # (the UNet masks its keys), so the step's loss and update, carried by the other views,

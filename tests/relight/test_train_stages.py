@@ -1,13 +1,15 @@
 """Trainer step functions on the real tiny UNet and VAE: the decoder fine-tuning stage
 changes the decoder alone, the UNet's EMA warms up from its own first step, and the
-residual loss diffuses target - cond."""
+residual loss diffuses target - cond; relit images composed in pixels; training at pure
+noise; the pixel term of the decoded x0 prediction."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import nnx
 
 import relight_tiny
-from relight import losses, schedule, train
+from relight import conditioning, losses, schedule, train
 
 UNET, VAE = relight_tiny.TINY_UNET, relight_tiny.TINY_VAE
 
@@ -78,3 +80,95 @@ def test_residual_loss_diffuses_target_minus_cond():
   plain, _ = losses.diffusion_loss(unet, batch, key, sched, drop_prob=0.0)
   np.testing.assert_allclose(float(residual), float(plain_zero), rtol=1e-6)
   assert abs(float(residual) - float(plain)) > 1e-3
+
+
+def _decode_each(vae, latents):
+  """Brute force: every view decoded on its own, [B, N, h, w, C] -> [B, N, H, W, 3] numpy."""
+  return np.stack([np.stack([np.asarray(vae.decode(z[None]))[0] for z in views]) for views in latents])
+
+
+def test_compose_in_pixels_adds_the_decoded_change_to_the_inputs():
+  _, vae = train.build_models(UNET, VAE, seed=0)
+  rng = np.random.default_rng(4)
+  b, n, h, scale = 1, 3, 4, 0.5
+  z = jnp.asarray(rng.normal(size=(b, n, h, h, 8)), jnp.float32)
+  cond = jnp.asarray(rng.normal(size=(b, n, h, h, 8)), jnp.float32)
+  inputs = jnp.asarray(rng.uniform(-0.9, 0.9, (b, n, 2 * h, 2 * h, 3)), jnp.float32)
+  got = conditioning.compose(vae, z, cond, inputs, scale, residual=True, pixel_residual=True)
+  want = np.clip(np.asarray(inputs) + _decode_each(vae, (cond + z) / scale) - _decode_each(vae, cond / scale), -1, 1)
+  np.testing.assert_allclose(np.asarray(got), want, atol=1e-5)
+  # Latent residual: decode(cond + z); a zero sample in pixels returns the inputs exactly.
+  latent = conditioning.compose(vae, z, cond, inputs, scale, residual=True, pixel_residual=False)
+  np.testing.assert_allclose(np.asarray(latent), np.clip(_decode_each(vae, (cond + z) / scale), -1, 1), atol=1e-5)
+  same = conditioning.compose(vae, jnp.zeros_like(z), cond, inputs, scale, residual=True, pixel_residual=True)
+  np.testing.assert_allclose(np.asarray(same), np.asarray(inputs), atol=1e-6)
+
+
+class _Recorder:
+  """The real tiny UNet, called through: keeps the noise levels and outputs it saw."""
+
+  def __init__(self, unet):
+    self.unet, self.levels, self.outputs, self.inputs = unet, [], [], []
+
+  def __call__(self, x_t, cond, rays, ref, t, **kwargs):
+    out = self.unet(x_t, cond, rays, ref, t, **kwargs)
+    self.levels.append(np.asarray(t))
+    self.outputs.append(np.asarray(out))
+    self.inputs.append(np.asarray(x_t))
+    return out
+
+
+def _latent_batch(rng, b=2, n=3, h=4):
+  ref = jnp.zeros((b, n, h, h, 1)).at[:, 0].set(1.0)
+  return {"target_latents": jnp.asarray(rng.normal(size=(b, n, h, h, 8)), jnp.float32),
+          "cond_latents": jnp.asarray(rng.normal(size=(b, n, h, h, 8)), jnp.float32),
+          "raymaps": jnp.asarray(rng.normal(size=(b, n, h, h, 6)), jnp.float32), "reference_map": ref}
+
+
+def test_max_noise_fraction_trains_at_pure_noise():
+  unet, _ = train.build_models(UNET, VAE, seed=0)
+  batch, sched = _latent_batch(np.random.default_rng(5), b=16), schedule.NoiseSchedule()
+  pure = float(sched.noise_level(np.array([1.0]), 3)[0])
+  for fraction in (1.0, 0.0):
+    rec = _Recorder(unet)
+    losses.diffusion_loss(rec, batch, jax.random.key(6), sched, drop_prob=0.0, max_noise_fraction=fraction)
+    levels = rec.levels[0].reshape(-1)
+    at_pure = np.isclose(levels, pure, rtol=0, atol=1e-6)
+    if fraction == 1.0:
+      assert at_pure.all(), levels
+      # zero terminal SNR: x_t is the noise alone, unit variance, uncorrelated with x0
+      x_t = rec.inputs[0]
+      assert abs(x_t.std() - 1.0) < 0.05
+      assert abs(np.corrcoef(x_t.ravel(), np.asarray(batch["target_latents"]).ravel())[0, 1]) < 0.05
+    else:
+      assert not at_pure.any(), levels
+
+
+def test_pixel_loss_is_the_decoded_x0_prediction_against_the_targets():
+  """At t = 1 under v-prediction with zero terminal SNR, x0 = -v: the pixel term is the MSE of
+  inputs + decode(cond - v) - decode(cond) against the targets over the non-reference views."""
+  unet, vae = train.build_models(UNET, VAE, seed=0)
+  rng = np.random.default_rng(7)
+  batch, sched, scale = _latent_batch(rng, b=2, n=3), schedule.NoiseSchedule(), 0.5
+  inputs = jnp.asarray(rng.uniform(-1, 1, (2, 3, 8, 8, 3)), jnp.float32)
+  targets = jnp.asarray(rng.uniform(-1, 1, (2, 3, 8, 8, 3)), jnp.float32)
+  rec = _Recorder(unet)
+  pixel = {"vae": vae, "latent_scale": scale, "inputs": inputs, "targets": targets, "weight": 2.0,
+           "pixel_residual": True}
+  loss, stats = losses.diffusion_loss(rec, batch, jax.random.key(8), sched, drop_prob=0.0, residual=True,
+                                      max_noise_fraction=1.0, pixel_loss=pixel)
+  cond = np.asarray(batch["cond_latents"])
+  x0 = -rec.outputs[0]
+  images = np.clip(np.asarray(inputs) + _decode_each(vae, (cond + x0) / scale) - _decode_each(vae, cond / scale),
+                   -1, 1)
+  want = np.mean(np.square(images - np.asarray(targets))[:, 1:])
+  np.testing.assert_allclose(float(stats["pixel_mse"]), want, rtol=1e-4)
+  latent_only, _ = losses.diffusion_loss(unet, batch, jax.random.key(8), sched, drop_prob=0.0, residual=True,
+                                         max_noise_fraction=1.0)
+  np.testing.assert_allclose(float(loss), float(latent_only) + 2.0 * want, rtol=1e-4)
+  # the pixel term trains the UNet: finite, non-zero gradients
+  grads = nnx.grad(lambda m: losses.diffusion_loss(
+      m, batch, jax.random.key(8), sched, drop_prob=0.0, residual=True, max_noise_fraction=1.0,
+      pixel_loss=pixel)[0])(unet)
+  leaves = [np.asarray(g) for g in jax.tree.leaves(nnx.state(grads, nnx.Param))]
+  assert all(np.isfinite(g).all() for g in leaves) and max(np.abs(g).max() for g in leaves) > 0
