@@ -14,7 +14,10 @@ PSNR/SSIM/LPIPS at the model's resolution, next to
   * identity: the raw inputs (no relighting),
   * colour transfer: each view's foreground matched in per-channel mean/std to the
     reference's foreground (relight.baselines.color_transfer),
-  * the VAE ceiling: relit_gt through the model's VAE and back,
+  * the VAE ceiling: relit_gt through the model's VAE and back (and, for a model that composes
+    its result in pixels, relit_gt's latents composed so: the ceiling of that path),
+  * two oracles that read relit_gt (not baselines; they say what limits colour transfer):
+    the best per-view affine colour map, and a gain per 8 x 8 pixel block,
 and the model relighting groups of N = 1, 2, 4, 8 views jointly (each group is the
 reference plus N views; parameters do not depend on N), then the sampler steps and
 guidance scales at the largest N with their seconds (error against run time).
@@ -90,6 +93,22 @@ def vae_round_trip(model, scenes: list[dict]) -> list[np.ndarray]:
   return out
 
 
+def composed_ceiling(model, scenes: list[dict], conditioning_inputs: list[np.ndarray]) -> list[np.ndarray]:
+  """The best a model composing in pixels can give: its conditioning images plus the decoded
+  change from their latents to relit_gt's (relight.conditioning.compose with z = E(gt) - E(cond))."""
+  import jax.numpy as jnp
+  from relight import conditioning
+  out = []
+  for s, cond_images in zip(scenes, conditioning_inputs):
+    cond_images = jnp.asarray(cond_images, jnp.float32)[None]
+    targets = jnp.asarray(s["targets"], jnp.float32)[None]
+    z_gt = conditioning.encode_latents(model.vae, targets, model.latent_scale)
+    z_cond = conditioning.encode_latents(model.vae, cond_images, model.latent_scale)
+    out.append(np.asarray(conditioning.compose(model.vae, z_gt - z_cond, z_cond, cond_images, model.latent_scale,
+                                               residual=True, pixel_residual=True))[0])
+  return out
+
+
 def relight_all(model, scenes, group_size, steps, guidance, sampler) -> tuple[list[np.ndarray], float]:
   from relight import cli as relight_cli
   preds, t0 = [], time.perf_counter()
@@ -140,6 +159,18 @@ def main(argv=None) -> int:
   add("colour transfer", "-", "-", "-", transfer, time.perf_counter() - t0)
   t0 = time.perf_counter()
   add("VAE ceiling (relit_gt round trip)", "-", "-", "-", vae_round_trip(model, scenes), time.perf_counter() - t0)
+  if model.record.get("pixel_residual"):
+    t0 = time.perf_counter()
+    add("ceiling: relit_gt composed in px", "-", "-", "-", composed_ceiling(
+        model, scenes, transfer if model.record.get("color_transfer_inputs") else [s["inputs"] for s in scenes]),
+        time.perf_counter() - t0)
+  # Oracles read relit_gt: how much of colour transfer's error is global colour, how much shading.
+  add("oracle: affine colour from gt", "-", "-", "-",
+      [baselines.oracle_affine(to_unit(t), to_unit(s["targets"]), s["masks"]) * 2 - 1
+       for t, s in zip(transfer, scenes)], 0.0)
+  add("oracle: 8 px gain from gt", "-", "-", "-",
+      [baselines.oracle_gain(to_unit(t), to_unit(s["targets"]), s["masks"], 8) * 2 - 1
+       for t, s in zip(transfer, scenes)], 0.0)
   for n in a.group_sizes:
     preds, seconds = relight_all(model, scenes, n + 1, steps_list[0], guidance_list[0], a.sampler)
     add("model", n, steps_list[0], guidance_list[0], preds, seconds)

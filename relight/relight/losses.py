@@ -51,10 +51,10 @@ def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, reference_weight=0.
     x0 = x0 - batch["cond_latents"].astype(jnp.float32)
   b, n = x0.shape[:2]
   k_t, k_eps, k_drop = jax.random.split(rng, 3)
-  k_t, k_max = jax.random.split(k_t)
   t = 1.0 - jax.random.uniform(k_t, (b,))  # (0, 1]: never the noise-free end
-  if max_noise_fraction:
-    t = jnp.where(jax.random.bernoulli(k_max, max_noise_fraction, (b,)), 1.0, t)
+  if max_noise_fraction:  # its own key, so runs without it draw what they always drew
+    at_max = jax.random.bernoulli(jax.random.fold_in(k_t, 1), max_noise_fraction, (b,))
+    t = jnp.where(at_max, 1.0, t)
   eps = jax.random.normal(k_eps, x0.shape)
   drop = jax.random.bernoulli(k_drop, drop_prob, (b,))
   alpha, sigma = schedule.alpha_sigma(t, num_views=n)

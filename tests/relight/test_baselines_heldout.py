@@ -75,3 +75,28 @@ def test_group_psnr_scores_non_reference_views_only():
   unit = lambda x: np.clip((x + 1) / 2, 0, 1)
   mse = np.mean((unit(relit[:, 1:]) - unit(targets[:, 1:])) ** 2, axis=(2, 3, 4))
   np.testing.assert_allclose(got, np.mean(-10 * np.log10(mse), axis=1), rtol=1e-5)
+
+
+def test_oracle_affine_recovers_an_affine_recolouring_and_is_least_squares():
+  rng = np.random.default_rng(3)
+  images, masks = _views(rng)
+  scale, offset = np.array([0.5, 1.2, 0.8]), np.array([0.1, -0.05, 0.2])
+  targets = np.where(masks[..., None] > 0.5, images * scale + offset, images)
+  np.testing.assert_allclose(baselines.oracle_affine(images, targets, masks), np.clip(targets, 0, 1), atol=1e-9)
+  # On noisy targets, no other affine map of a channel does better (the normal equations hold).
+  noisy = np.clip(targets + rng.normal(0, 0.05, targets.shape), 0, 1)
+  fit = baselines.oracle_affine(images, noisy, masks)
+  fg = masks[1] > 0.5
+  x, y, f = images[1][fg][:, 0], noisy[1][fg][:, 0], fit[1][fg][:, 0]
+  residual = y - f
+  assert abs(residual.sum()) < 1e-8 and abs((residual * x).sum()) < 1e-8
+
+
+def test_oracle_gain_recovers_a_blockwise_shading():
+  rng = np.random.default_rng(4)
+  images, masks = _views(rng)
+  gain = rng.uniform(0.5, 1.5, (3, 4, 4, 3))  # 4 x 4 cells of 4 px
+  shading = np.repeat(np.repeat(gain, 4, axis=1), 4, axis=2)
+  targets = np.where(masks[..., None] > 0.5, images * shading, images)
+  out = baselines.oracle_gain(images, targets, masks, cell=4)
+  np.testing.assert_allclose(out, np.clip(targets, 0, 1), atol=1e-9)

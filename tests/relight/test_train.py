@@ -1,4 +1,4 @@
-"""The trainer on the real UNet and VAE at a tiny size: sharded equals unsharded,
+"""The trainer on the real UNet and VAE at a tiny size: sharded (data x fsdp) equals unsharded,
 restore on another mesh, stage transitions continue params and optimizer state,
 the denoiser step trains classifier-free guidance, bf16 option."""
 import jax
@@ -43,12 +43,23 @@ def tree_close(a, b, rtol=2e-5, atol=2e-6):
     np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
 
 
-def test_eight_devices_match_one(dataset, one_device_run, tmp_path):
+def test_eight_devices_with_fsdp_match_one(dataset, one_device_run, tmp_path):
+  """The batch split over 8 devices (data 2 x fsdp 4) and the parameters sharded 4-way over
+  'fsdp': the same losses and training as on one device."""
   out1, r1 = one_device_run
-  out8 = tmp_path / "run8"
-  r8 = train.train(out8, dataset=dataset, num_devices=8, **RUN)
+  import relight.mesh as m
+  old = m.MIN_FSDP_SIZE
+  m.MIN_FSDP_SIZE = 16  # shard even the tiny model's small kernels
+  try:
+    out8 = tmp_path / "run8"
+    r8 = train.train(out8, dataset=dataset, num_devices=8, fsdp=4, **RUN)
+  finally:
+    m.MIN_FSDP_SIZE = old
   assert r1["step"] == r8["step"] == TOTAL
-  assert r8["mesh"].devices.size == 8
+  assert r8["mesh"].devices.size == 8 and dict(r8["mesh"].shape) == {"data": 2, "fsdp": 4}
+  kernel = r8["state"]["unet"]["params"]["conv_in"]["kernel"]
+  assert "fsdp" in tuple(kernel.sharding.spec)
+  assert kernel.addressable_shards[0].data.size == kernel.size // 4
   l1, l8 = relight_tiny.read_losses(out1), relight_tiny.read_losses(out8)
   assert [s for s, _ in l1] == list(range(1, TOTAL + 1))
   np.testing.assert_allclose([v for _, v in l8], [v for _, v in l1], rtol=2e-5)
@@ -57,22 +68,6 @@ def test_eight_devices_match_one(dataset, one_device_run, tmp_path):
   p0 = train.split_params(train.build_models(RUN["unet_config"], RUN["vae_config"], RUN["seed"])[0])[1]
   assert max(np.abs(np.asarray(a) - np.asarray(b)).max()
              for a, b in zip(jax.tree.leaves(p0), jax.tree.leaves(r1["state"]["unet"]["params"]))) > 1e-4
-
-
-def test_fsdp_matches_one_device(dataset, one_device_run, tmp_path):
-  # Parameters sharded over 'fsdp' (4-way) x 'data' (2-way): same numbers.
-  _, r1 = one_device_run
-  import relight.mesh as m
-  old = m.MIN_FSDP_SIZE
-  m.MIN_FSDP_SIZE = 16  # shard even the tiny model's small kernels
-  try:
-    r = train.train(tmp_path / "fsdp", dataset=dataset, num_devices=8, fsdp=4, **RUN)
-  finally:
-    m.MIN_FSDP_SIZE = old
-  kernel = r["state"]["unet"]["params"]["conv_in"]["kernel"]
-  assert "fsdp" in tuple(kernel.sharding.spec)
-  assert kernel.addressable_shards[0].data.size == kernel.size // 4
-  trained_alike(r["state"], r1["state"])
 
 
 def test_restore_onto_a_smaller_mesh(dataset, one_device_run, tmp_path):
@@ -200,7 +195,9 @@ def test_denoiser_step_trains_guidance_by_masking_the_reference(dataset, one_dev
 
 
 def test_bf16_compute_trains_finite(dataset, tmp_path):
-  r = train.train(tmp_path / "bf16", dataset=dataset, num_devices=2, compute_dtype="bfloat16", **RUN)
+  # One denoiser stage on one device: the VAE step's program is the f32 runs' (compiled once).
+  run = dict(RUN, stages=RUN["stages"][:1])
+  r = train.train(tmp_path / "bf16", dataset=dataset, num_devices=1, compute_dtype="bfloat16", **run)
   assert np.isfinite(r["loss"])
   assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(jax.device_get(r["state"])))
   assert r["state"]["unet"]["params"]["conv_in"]["kernel"].dtype == jnp.float32  # master weights f32
