@@ -26,7 +26,10 @@ Empty-space skipping (`hull_resolution` > 0, bounded scenes with masks): the
 visual hull of the training masks (nerfcast.hull) narrows every ray's interval
 to the occupied voxels, train, test and turntable rays alike; training batches
 are drawn from the rays that meet the hull only (the others render the known
-background exactly and have nothing to learn).
+background exactly and have nothing to learn). The hull is carved (and grown by a
+voxel for marching) once per SceneData; given `hull_cache` (a run's `hull.npz`) it
+is read from there when the file's key matches the masks, cameras, box and
+settings, and `save_hull_cache()` writes a freshly carved one there.
 """
 from __future__ import annotations
 
@@ -127,8 +130,12 @@ class SceneData:
   """Train and test rays of a scene; see the module docstring."""
 
   def __init__(self, scene_dir, config: DataConfig | None = None, *, bounded: bool | None = None,
-               load_test: bool = True):
+               load_test: bool = True, hull_cache=None):
     self.config = config or DataConfig()
+    self.hull_cache = Path(hull_cache) if hull_cache is not None else None
+    self._hull_grids = None  # (occupancy, grown), made once
+    self._hull_unsaved = False
+    self.hull_carved = False  # whether this load carved the hull (False: none, or read from the cache)
     self.scene = scene_lib.load_scene(scene_dir)
     self.center, self.radius = bounding_sphere(self.scene)
     train = scene_lib.load_split(self.scene, "train", image_set=self.config.image_set,
@@ -153,12 +160,9 @@ class SceneData:
   def set_bounded(self, bounded: bool) -> None:
     """(Re)computes the rays for a bounded box (True) or scene contraction (False)."""
     self.bounded = bool(bounded)
-    self.hull = None
+    self.hull, self._hull_grown = None, None
     if self.bounded and self.has_masks and self.config.hull_resolution > 0:
-      split = self.train_split
-      self.hull = hull_lib.carve(split.masks, split.intrinsics, split.camera_to_world, *self.box(),
-                                 resolution=self.config.hull_resolution,
-                                 margin_px=self.config.hull_margin_px)
+      self.hull, self._hull_grown = self._hull()
     self.train = self._split_rays(self.train_split, np.arange(len(self.train_split.names)))
     self.hull_skip = None
     if self.hull is not None:
@@ -170,6 +174,29 @@ class SceneData:
     self.test = None
     if self.test_split is not None:
       self.test = self._split_rays(self.test_split, np.full(len(self.test_split.names), self.reference_index))
+
+  def _hull(self) -> tuple[np.ndarray, np.ndarray]:
+    """(occupancy, occupancy grown by a voxel) of the training masks: from the cache or carved, once."""
+    if self._hull_grids is None:
+      split, res, margin = self.train_split, self.config.hull_resolution, self.config.hull_margin_px
+      self._hull_key = hull_lib.cache_key(split.masks, split.intrinsics, split.camera_to_world, *self.box(),
+                                          res, margin)
+      occ = hull_lib.read_cache(self.hull_cache, self._hull_key, res) if self.hull_cache else None
+      if occ is None:
+        occ = hull_lib.carve(split.masks, split.intrinsics, split.camera_to_world, *self.box(),
+                             resolution=res, margin_px=margin)
+        self.hull_carved = True
+        self._hull_unsaved = self.hull_cache is not None
+      else:
+        log.info("visual hull read from %s", self.hull_cache)
+      self._hull_grids = (occ, hull_lib.grow(occ))
+    return self._hull_grids
+
+  def save_hull_cache(self) -> None:
+    """Writes a hull carved by this load to `hull_cache` (nothing to do otherwise)."""
+    if self._hull_unsaved:
+      hull_lib.write_cache(self.hull_cache, self._hull_key, self._hull_grids[0])
+      self._hull_unsaved = False
 
   @property
   def num_images(self) -> int:
@@ -185,7 +212,7 @@ class SceneData:
     if self.hull is None:
       return rays
     lead = rays["near"].shape[:-1]
-    near, far = hull_lib.hull_intervals(self.hull, *self.box(), rays["origins"].reshape(-1, 3),
+    near, far = hull_lib.hull_intervals(self._hull_grown, *self.box(), rays["origins"].reshape(-1, 3),
                                         rays["directions"].reshape(-1, 3), rays["near"].reshape(-1, 1),
                                         rays["far"].reshape(-1, 1))
     return {**rays, "near": near.reshape(lead + (1,)), "far": far.reshape(lead + (1,))}

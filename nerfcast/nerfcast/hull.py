@@ -6,18 +6,31 @@ voxels of the object box whose centres project onto the (dilated) mask in
 every view that sees them (a view a voxel falls outside or behind does not
 carve it); a centre may land as far off the mask as the voxel's projected
 half-diagonal plus `margin_px`, so the hull keeps every voxel that overlaps
-the object, even at the silhouette's edge. `hull_intervals` marches each ray through the
-occupancy and narrows its [near, far] to the first and last occupied voxel (with
-a voxel of padding each side); a ray that meets no occupied voxel gets an empty
-interval (near = far), which renders as the known background.
+the object, even at the silhouette's edge. `grow` dilates the occupancy by one
+voxel (done once, where a scene's hull is set); `hull_intervals` marches each ray
+through that grown grid and narrows its [near, far] to the first and last occupied
+voxel (with a march step of padding each side); a ray that meets no occupied voxel
+gets an empty interval (near = far), which renders as the known background.
 
-Everything here is numpy, run once when a scene is loaded.
+Everything here is numpy, run once when a scene is loaded. Carving takes seconds
+(3 s at 16 views, 8 s at 64), so a run keeps its hull in `hull.npz` (`read_cache`,
+`write_cache`), keyed by a hash of everything the carve reads (`cache_key`).
 """
 from __future__ import annotations
+
+import hashlib
+import logging
+import zipfile
 
 import numpy as np
 
 from eval import cameras
+from eval.atomic import atomic_path
+
+log = logging.getLogger(__name__)
+
+# Part of every cache key: bump it when `carve` changes what it returns.
+CARVE_VERSION = "carve-1"
 
 
 def _voxel_centres(box_min, box_max, resolution: int) -> np.ndarray:
@@ -71,19 +84,26 @@ def carve(masks, intrinsics, camera_to_world, box_min, box_max, resolution: int 
   return keep.reshape((resolution,) * 3)
 
 
-def hull_intervals(occupancy, box_min, box_max, origins, directions, near, far,
-                   chunk: int = 16384) -> tuple[np.ndarray, np.ndarray]:
-  """Per-ray [near, far] narrowed to the occupied voxels.
+def grow(occupancy) -> np.ndarray:
+  """The occupancy [R, R, R] grown by one voxel (diagonals too): what `hull_intervals` marches.
 
-  occupancy [R, R, R] bool over the box; origins, directions [P, 3]; near, far
-  [P, 1] -> near, far [P, 1] float32 (near = far for rays that meet no occupied
-  voxel). Marches at half a voxel through the occupancy grown by one voxel.
+  Marching the grown grid finds every ray that enters an occupied voxel, even at a
+  corner: the grown block holds a ball of one voxel around each of its points, so
+  the ray spends over a voxel in it (more than a march step), on both sides of
+  every occupied point it crosses.
   """
-  # Marching the occupancy grown by one voxel finds every ray that enters an
-  # occupied voxel, even at a corner: the grown block holds a ball of one voxel
-  # around each of its points, so the ray spends over a voxel in it (more than a
-  # march step), on both sides of every occupied point it crosses.
-  occ = _dilate(np.asarray(occupancy, bool))
+  return _dilate(np.asarray(occupancy, bool))
+
+
+def hull_intervals(grown, box_min, box_max, origins, directions, near, far,
+                   chunk: int = 16384) -> tuple[np.ndarray, np.ndarray]:
+  """Per-ray [near, far] narrowed to the occupied voxels of the grown grid.
+
+  grown [R, R, R] bool over the box: `grow(occupancy)`; origins, directions [P, 3];
+  near, far [P, 1] -> near, far [P, 1] float32 (near = far for rays that meet no
+  occupied voxel). Marches at half a voxel.
+  """
+  occ = np.asarray(grown, bool)
   res = np.asarray(occ.shape)
   lo, hi = np.asarray(box_min, np.float64), np.asarray(box_max, np.float64)
   cell = (hi - lo) / res
@@ -111,3 +131,46 @@ def hull_intervals(occupancy, box_min, box_max, origins, directions, near, far,
     out_near[sl] = np.where(any_hit, t_first, n)
     out_far[sl] = np.where(any_hit, np.maximum(t_last, t_first), n)
   return out_near.astype(np.float32)[:, None], out_far.astype(np.float32)[:, None]
+
+
+def cache_key(masks, intrinsics, camera_to_world, box_min, box_max, resolution: int,
+              margin_px: float) -> str:
+  """sha256 (hex) of everything `carve` reads: the binarised masks, cameras, box and settings."""
+  masks = np.asarray(masks) > 0.5
+  h = hashlib.sha256(CARVE_VERSION.encode())
+  h.update(repr((masks.shape, int(resolution), float(margin_px))).encode())
+  h.update(np.packbits(masks).tobytes())
+  for a in (intrinsics, camera_to_world, box_min, box_max):
+    h.update(np.ascontiguousarray(a, np.float64).tobytes())
+  return h.hexdigest()
+
+
+def read_cache(path, key: str, resolution: int) -> np.ndarray | None:
+  """The cached occupancy [R, R, R] if `path` holds one under `key`, else None.
+
+  A missing file, another key (the scene, cameras or settings changed) or a file
+  that cannot be read as a cache (logged, naming it) all return None: carve again.
+  """
+  try:
+    with np.load(path, allow_pickle=False) as f:
+      saved_key, occ = str(f["key"]), np.asarray(f["occupancy"])
+  except FileNotFoundError:
+    return None
+  except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+    log.warning("hull cache %s is unreadable (%s: %s); carving the hull again", path, type(e).__name__, e)
+    return None
+  if occ.dtype != bool or occ.shape != (resolution,) * 3:
+    log.warning("hull cache %s holds a %s %s grid, not %d^3 bool; carving the hull again",
+                path, occ.dtype, occ.shape, resolution)
+    return None
+  if saved_key != key:
+    log.info("hull cache %s is for other masks, cameras or settings; carving the hull again", path)
+    return None
+  return occ
+
+
+def write_cache(path, key: str, occupancy) -> None:
+  """Writes the occupancy under `key` to `path` atomically (temporary file, then rename)."""
+  with atomic_path(path) as tmp:
+    with open(tmp, "wb") as f:
+      np.savez(f, key=np.asarray(key), occupancy=np.asarray(occupancy, bool))

@@ -161,7 +161,10 @@ class Trainer:
     self.config = train_config or TrainConfig()
     self.run_dir = Path(run_dir) if run_dir is not None else None
     base_model_config = model_config if model_config is not None else model_lib.NerfCastConfig()
-    self.data = data_lib.SceneData(scene_dir, data_config, load_test=load_test)
+    # The run keeps its visual hull (HULL_CACHE) so a resume or a render does not carve again;
+    # it is written once the run folder is known to be this run's (save_hull_cache).
+    self.data = data_lib.SceneData(scene_dir, data_config, load_test=load_test,
+                                   hull_cache=self.run_dir / HULL_CACHE if self.run_dir else None)
     self.model_config, self.skips = skips_lib.apply_skips(base_model_config, self.data, skip_config)
     self.model_config = fit_to_scene(self.model_config, self.data)
     bounded = getattr(self.model_config, "bounded_box", self.data.bounded)
@@ -306,6 +309,7 @@ class Trainer:
     trainer = cls(scene_dir, run_dir=run_dir, train_config=train_config, data_config=data_config)
     if not trainer.restore(step):
       raise InputError(run_dir / "checkpoints", "run has no checkpoint")
+    trainer.data.save_hull_cache()
     return trainer
 
 
@@ -352,6 +356,7 @@ def plot_metrics(rows: list[dict], path: Path, title: str = "") -> None:
 # ---------------------------------------------------------------------- the run
 
 RUN_INFO = "run_info.json"
+HULL_CACHE = "hull.npz"  # the run's visual hull (nerfcast.hull.write_cache), beside the checkpoints
 # run_info entries a checkpoint's shapes and meaning depend on; a resume must not change them.
 RESUME_KEYS = ("image_set", "num_train_images", "reference_index", "optimizer", "model_config")
 
@@ -419,6 +424,7 @@ def _train(scene_dir, run_dir, image_set, progress, stop: StopFlag) -> dict:
   # A resumed run must be the same run: compare before anything in run_dir is touched.
   check_resume_config(run_dir, info)
   run_dir.mkdir(parents=True, exist_ok=True)
+  trainer.data.save_hull_cache()
   resumed = trainer.restore()
   atomic_write_text(run_dir / "config.gin", gin.operative_config_str())
   atomic_write_text(run_dir / "config_all.gin", gin.config_str())

@@ -83,6 +83,56 @@ def test_hull_narrows_rays_to_the_object_and_batches_only_those(tmp_path):
   assert np.all(batch["far"] > batch["near"])
 
 
+def test_hull_cache_is_reused_while_its_key_matches_and_recarved_otherwise(tmp_path, monkeypatch, caplog):
+  from nerfcast import hull as hull_lib
+  root = tmp_path / "toy"
+  write_toy_scene(root, num_train=6, num_test=2, size=20)
+  cache = tmp_path / "run" / "hull.npz"
+  first = data_lib.SceneData(root, hull_cache=cache)
+  assert first.hull_carved and not cache.exists()  # written only when asked (the run folder is the run's)
+  first.save_hull_cache()
+  split, cfg = first.train_split, first.config
+  with np.load(cache) as f:  # keyed by what the carve read
+    assert str(f["key"]) == hull_lib.cache_key(split.masks, split.intrinsics, split.camera_to_world, *first.box(),
+                                                cfg.hull_resolution, cfg.hull_margin_px)
+  carved = hull_lib.carve  # the independent reference for every load below
+  carves = []
+  monkeypatch.setattr(hull_lib, "carve", lambda *a, **k: carves.append(k) or carved(*a, **k))
+
+  second = data_lib.SceneData(root, hull_cache=cache)
+  assert not carves and not second.hull_carved
+  np.testing.assert_array_equal(second.hull, carved(split.masks, split.intrinsics, split.camera_to_world,
+                                                    *first.box(), resolution=cfg.hull_resolution,
+                                                    margin_px=cfg.hull_margin_px))
+  for key in ("near", "far"):
+    np.testing.assert_array_equal(second.train.rays[key], first.train.rays[key])
+    np.testing.assert_array_equal(second.test.rays[key], first.test.rays[key])
+  second.set_bounded(True)  # once per load, whatever asks again
+  assert not carves
+
+  # Another margin is another hull: carved again, and the cache rewritten under the new key.
+  wider = data_lib.SceneData(root, data_lib.DataConfig(hull_margin_px=3.0), hull_cache=cache)
+  assert len(carves) == 1 and carves[0]["margin_px"] == 3.0 and wider.hull.sum() > first.hull.sum()
+  wider.save_hull_cache()
+  assert data_lib.SceneData(root, data_lib.DataConfig(hull_margin_px=3.0), hull_cache=cache).hull_carved is False
+  assert len(carves) == 1
+
+  # A damaged cache is named in the log and carved again, never a traceback.
+  for damage in (b"not a zip file", cache.read_bytes()[:200]):
+    cache.write_bytes(damage)
+    caplog.clear()
+    again = data_lib.SceneData(root, hull_cache=cache)
+    assert again.hull_carved and "unreadable" in caplog.text and str(cache) in caplog.text
+    np.testing.assert_array_equal(again.hull, first.hull)
+    again.save_hull_cache()
+    assert not data_lib.SceneData(root, hull_cache=cache).hull_carved
+  # A readable file that holds no hull of this size: carved again too.
+  np.savez(cache, key=np.asarray("x"), occupancy=np.zeros((3, 3, 3)))
+  caplog.clear()
+  assert data_lib.SceneData(root, hull_cache=cache).hull_carved and f"not {cfg.hull_resolution}^3 bool" in caplog.text
+  assert not list(cache.parent.glob(".hull*"))  # atomic writes left no temporary files
+
+
 def test_image_set_selects_the_extra_images_and_errors_name_the_file(toy, tmp_path):
   import shutil
   root = tmp_path / "scene"

@@ -86,7 +86,7 @@ def test_intervals_contain_every_occupied_stretch(sphere_hull):
   d = -o + rng.normal(size=(300, 3)) * 0.8
   d /= np.linalg.norm(d, axis=-1, keepdims=True)
   near, far = np.full((300, 1), 0.5), np.full((300, 1), 6.0)
-  n2, f2 = hull.hull_intervals(occ, *BOX, o, d, near, far)
+  n2, f2 = hull.hull_intervals(hull.grow(occ), *BOX, o, d, near, far)
   truth = _brute_force(occ, o, d, near, far)
   voxel = 2.0 / 32
   misses, slack = 0, []
@@ -107,7 +107,7 @@ def test_every_object_pixel_of_a_new_view_meets_the_hull(sphere_hull):
   masks, ks, c2ws = _views(6, seed=9)  # views the hull was not carved from
   rays = cameras.pixel_rays(ks, c2ws, 32, 32)
   o, d = rays["origins"].reshape(-1, 3), rays["directions"].reshape(-1, 3)
-  near, far = hull.hull_intervals(occ, *BOX, o, d, np.full((len(o), 1), 0.1), np.full((len(o), 1), 5.0))
+  near, far = hull.hull_intervals(hull.grow(occ), *BOX, o, d, np.full((len(o), 1), 0.1), np.full((len(o), 1), 5.0))
   hit = (far > near)[:, 0]
   assert hit[masks.reshape(-1) > 0.5].all()
   assert hit.mean() < 0.8 * 1.0 and hit.mean() > (masks > 0.5).mean()

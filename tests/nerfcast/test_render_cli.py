@@ -9,6 +9,7 @@ from eval import imageio
 from eval.scene import load_scene
 from eval.toy_scene import write_toy_scene
 from nerfcast import data as data_lib
+from nerfcast import hull as hull_lib
 from nerfcast import render_cli, render_views
 from nerfcast import train as train_lib
 
@@ -30,9 +31,12 @@ def trained(tmp_path_factory):
   return scene, run
 
 
-def test_render_cli_writes_views_maps_and_video(trained, tmp_path):
+def test_render_cli_writes_views_maps_and_video(trained, tmp_path, monkeypatch):
   scene_dir, run = trained
   out = tmp_path / "out"
+  # The run kept its hull: rendering reads it and carves nothing.
+  assert (run / train_lib.HULL_CACHE).is_file()
+  monkeypatch.setattr(hull_lib, "carve", lambda *a, **k: pytest.fail("render carved the hull again"))
   rc = render_cli.main(["--run", str(run), "--scene", str(scene_dir), "--out", str(out),
                         "--turntable_frames", "6", "--fps", "6", "--chunk", "128", "--num_devices", "2"])
   assert rc == 0
