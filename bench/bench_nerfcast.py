@@ -2,6 +2,7 @@
 
   python bench/bench_nerfcast.py [--quick] [--budgets 30,60,120,180] [--size 64] [--views 64]
       [--variants full,no_reflections] [--scenes diffuse,shiny] [--profile] [--out runs/bench_nerfcast]
+      [--overwrite]
 
 Scenes (rendered once by datagen, 256 samples per pixel): "diffuse" is the
 built-in `diffuse_demo` (matte, one light), fitted on its own images; "shiny"
@@ -18,12 +19,16 @@ and the camp_zipnerf figures quoted from a measured run, and writes CSV.
 Part 3 (`--profile`): the step's milliseconds as cpu_small's speed-ups are
 undone one at a time (a profile by stage, by ablation), with the ratio to the
 shipped config.
+Parts 1 and 3 time steps the same way (timed_steps). --out is the bench's own
+folder (marked by bench_nerfcast.json): an existing folder of other files is
+refused unless --overwrite.
 Run real figures on an otherwise idle machine; timings on a shared one are noisy.
 """
 from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 import sys
 import time
@@ -34,6 +39,7 @@ import numpy as np
 VARIANT_FILES = {"full": "full.gin", "no_reflections": "no_reflections.gin",
                  "appearance_embedding": "appearance_embedding.gin", "no_embedding": "no_embedding.gin"}
 ROOT = Path(__file__).resolve().parents[1]
+MARKER = "bench_nerfcast.json"  # marks --out as this bench's folder (eval.atomic.check_output_dir)
 
 
 EXTRA_GIN_FILES: list[str] = []  # --quick adds the tiny test model
@@ -79,21 +85,35 @@ def _BOX_ONLY_SKIPS():
   return skips_lib.SkipConfig(skip_cone_casting_if_diffuse=False, no_embeddings_if_lit_alike=False)
 
 
-def throughput(scene: Path, variants, batch: int, steps: int, extra) -> list[dict]:
+def timed_steps(scene: Path, variant: str, bindings, image_set, steps: int, warmup: int = 2):
+  """(trainer, seconds of each of `steps` train steps) for a variant with these bindings.
+
+  The trainer keeps the variant's cones and embeddings (_BOX_ONLY_SKIPS); the first
+  `warmup` steps (compilation) are not timed. Parts 1 and 3 both time steps this way.
+  """
   import jax
-  from nerfcast import render_views
+  from nerfcast import data as data_lib
   from nerfcast import train as train_lib
+  _parse_variant(variant, bindings)
+  trainer = train_lib.Trainer(scene, train_config=train_lib.TrainConfig(),
+                              data_config=data_lib.DataConfig(image_set=image_set),
+                              skip_config=_BOX_ONLY_SKIPS())
+  for _ in range(warmup):
+    jax.block_until_ready(trainer.train_step()["loss"])
+  times = []
+  for _ in range(steps):
+    t0 = time.perf_counter()
+    jax.block_until_ready(trainer.train_step()["loss"])
+    times.append(time.perf_counter() - t0)
+  return trainer, times
+
+
+def throughput(scene: Path, variants, batch: int, steps: int, extra, image_set) -> list[dict]:
+  from nerfcast import render_views
   rows = []
   for variant in variants:
-    _parse_variant(variant, [f"TrainConfig.batch_size = {batch}", *extra])
-    trainer = train_lib.Trainer(scene, train_config=train_lib.TrainConfig(),
-                                skip_config=_BOX_ONLY_SKIPS())
-    jax.block_until_ready(trainer.train_step()["loss"])  # compile
-    t0 = time.perf_counter()
-    for _ in range(steps):
-      stats = trainer.train_step()
-    jax.block_until_ready(stats["loss"])
-    train_rays = batch * steps / (time.perf_counter() - t0)
+    trainer, times = timed_steps(scene, variant, [f"TrainConfig.batch_size = {batch}", *extra], image_set, steps)
+    train_rays = batch * steps / sum(times)
     fn = render_views.make_render_chunk(trainer.model_graphdef, trainer.mesh)
     rays = {k: v[0] for k, v in trainer.data.test.rays.items()}
     render_views.render_rays(fn, trainer.model_state, rays, trainer.mesh, trainer.config.render_chunk)  # compile
@@ -125,23 +145,10 @@ PROFILE_STEPS = (
 
 
 def profile(scene: Path, variant: str, batch: int, steps: int, extra, image_set) -> list[dict]:
-  import jax
-  from nerfcast import data as data_lib
-  from nerfcast import train as train_lib
   rows, bindings = [], [f"TrainConfig.batch_size = {batch}", *extra]
   for label, more in PROFILE_STEPS:
     bindings = bindings + more
-    _parse_variant(variant, bindings)
-    trainer = train_lib.Trainer(scene, train_config=train_lib.TrainConfig(),
-                                data_config=data_lib.DataConfig(image_set=image_set),
-                                skip_config=_BOX_ONLY_SKIPS())
-    jax.block_until_ready(trainer.train_step()["loss"])
-    jax.block_until_ready(trainer.train_step()["loss"])
-    times = []
-    for _ in range(steps):
-      t0 = time.perf_counter()
-      jax.block_until_ready(trainer.train_step()["loss"])
-      times.append(time.perf_counter() - t0)
+    _, times = timed_steps(scene, variant, bindings, image_set, steps)
     rows.append({"config": label, "ms_step": 1e3 * float(np.median(times))})
   base = rows[0]["ms_step"]
   print(f"\n== where a step's time goes ({variant}, batch {batch}, median of {steps} steps): "
@@ -239,8 +246,27 @@ def main(argv=None) -> int:
   parser.add_argument("--skip_throughput", action="store_true")
   parser.add_argument("--throughput_only", action="store_true", help="part 1 only")
   parser.add_argument("--gin_bindings", nargs="*", default=[], help="extra bindings for every run")
-  parser.add_argument("--out", default=str(ROOT / "runs" / "bench_nerfcast"))
+  parser.add_argument("--out", default=str(ROOT / "runs" / "bench_nerfcast"),
+                      help=f"the bench's folder: rendered scenes (reused) and psnr_vs_time.csv; an existing "
+                           f"folder must be an earlier bench's (it holds {MARKER})")
+  parser.add_argument("--overwrite", action="store_true",
+                      help="write into an existing --out that is not an earlier bench's")
   args = parser.parse_args(argv)
+  args.command = list(sys.argv[1:] if argv is None else argv)
+  from eval.errors import run_cli
+  return run_cli(lambda: _run(args))
+
+
+def claim_out(out: Path, overwrite: bool, command) -> None:
+  """Makes `out` the bench's folder, refusing (InputError) a folder of other files unless overwrite."""
+  from eval.atomic import atomic_write_text, check_output_dir
+  check_output_dir(out, MARKER, overwrite)
+  out.mkdir(parents=True, exist_ok=True)
+  # Written first, not last: the folder's scenes are reused by later runs, finished or not.
+  atomic_write_text(out / MARKER, json.dumps({"command": list(command)}, indent=1))
+
+
+def _run(args) -> int:
   budgets = sorted(float(b) for b in args.budgets.split(","))
   size, batch, steps = args.size, args.batch, args.steps
   extra = list(args.gin_bindings)
@@ -255,22 +281,24 @@ def main(argv=None) -> int:
     if v not in VARIANT_FILES:
       raise SystemExit(f"unknown variant {v!r}; choose from {sorted(VARIANT_FILES)}")
   out = Path(args.out)
-  out.mkdir(parents=True, exist_ok=True)
+  claim_out(out, args.overwrite, args.command)
   import logging
   logging.basicConfig(level=logging.WARNING)
   import jax
   print(f"devices: {jax.devices()} cpu cores: {os.cpu_count()} (machine may be shared: timings noisy)")
   scenes = make_scenes(out, size, args.scenes.split(","), args.views)
   first = next(iter(scenes))
+  first_set = args.image_set or IMAGE_SET_OF.get(first)
   if not args.skip_throughput:
-    throughput(scenes[first], variants, batch, steps, extra)
+    throughput(scenes[first], variants, batch, steps, extra, first_set)
   if args.profile:
-    profile(scenes[first], variants[0], batch, max(steps, 5), extra, args.image_set or IMAGE_SET_OF.get(first))
+    profile(scenes[first], variants[0], batch, max(steps, 5), extra, first_set)
   if args.throughput_only:
     return 0
   print(f"\n== test PSNR against training seconds ({size}x{size}, {args.views} training views)")
   rows = psnr_vs_time(scenes, variants, budgets, args.image_set, extra)
-  with open(out / "psnr_vs_time.csv", "w", newline="") as f:
+  from eval.atomic import atomic_path
+  with atomic_path(out / "psnr_vs_time.csv") as tmp, open(tmp, "w", newline="") as f:
     writer = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
     writer.writeheader()
     writer.writerows(rows)
