@@ -10,18 +10,30 @@ Rules (each one a gin knob of `SkipConfig`, on by default):
   when diffuse is established, never on a guess: a scene whose provenance lists
   its materials (datagen's `asset.parts[].material.kind`) is diffuse when every
   material is "diffuse"; one marked "shiny" never is; otherwise (marked "standard"
-  or "unknown", materials not known) the training images are measured. A glossy,
-  metal or mirror object shows highlights and reflected detail far brighter than
-  its typical pixel, so we take, per training image, the ratio of the 99.5th
-  percentile of luminance to the median within the object mask, in linear HDR
-  (the frames' `linear` EXRs where they have them), and call the scene diffuse
-  when the largest ratio is below `diffuse_peak_ratio`. Display images with more
-  than `max_clipped_fraction` of saturated pixels cannot show a highlight's
-  height: unsure. Unsure means cones stay on. Measured on datagen renders
-  (tests/nerfcast/test_skips_materials.py): diffuse objects reach ratios of 3-4,
-  metals of roughness <= 0.5 and mirrors 6 to 10^4, so the default 3.0 errs on
-  the side of keeping cones. A metal of roughness ~1 is optically diffuse by this
-  measure; its datagen provenance (a conductor) keeps its cones.
+  or "unknown", materials not known) the training images are measured, and called
+  diffuse only when two measures agree; else cones stay on:
+  - highlights: a glossy, metal or mirror object shows highlights far brighter than
+    its typical pixel; per training image, the 99.5th percentile of luminance over
+    the median within the object mask, in linear colour (the frames' `linear` EXRs
+    where they have them), must stay below `diffuse_peak_ratio` in every view.
+    Display images with more than `max_clipped_fraction` of saturated pixels cannot
+    show a highlight's height: unsure. Under flat light (an overcast sky) a mirror
+    or a rough gold sphere reads 1.9-2.4, as low as diffuse objects (1.5-2.2), so
+    this alone is no evidence;
+  - view dependence: a diffuse surface point looks the same from every view lit
+    alike. Points on the visual hull's surface seen by two training views (depths
+    agreeing within 1.5 voxels, away from the silhouette) are compared, colour to
+    the nearest of the 3x3 pixels around its projection; the share of points whose
+    colour changes by more than `view_change_tolerance` (relative) must be below
+    `diffuse_view_change_share`. Views lit differently, no hull (no masks) or
+    fewer than `min_view_points` compared points: unsure.
+  Measured on datagen renders (tests/nerfcast/test_skips_materials.py; spheres
+  and a bumpy blob, 32 px, 6 views under one map, 32 spp), the share over 0.1:
+  diffuse 0.02 (overcast) to 0.18 (studio light), glossy plastic 0.05-0.23, a
+  roughness-1 copper 0.10-0.24, gold of roughness 0.3-0.45 0.17-0.59, mirrors and
+  polished aluminium 0.38-0.68; the default 0.03 calls only a flat-lit, cleanly
+  rendered diffuse object diffuse. A metal of roughness ~1 is optically near
+  diffuse; its datagen provenance (a conductor) keeps its cones.
 * Masks turn on the bounded object box (`bounded_box=True`) and the known
   background (the data composites images over `DataConfig.background`).
 * Inputs all lit alike (`Scene.lit_alike()`, or a fitted image set that is lit
@@ -49,6 +61,9 @@ class SkipConfig:
   measure_diffuse: bool = True
   diffuse_peak_ratio: float = 3.0
   max_clipped_fraction: float = 0.01
+  view_change_tolerance: float = 0.1
+  diffuse_view_change_share: float = 0.03
+  min_view_points: int = 500
   bounded_box_if_masks: bool = True
   no_embeddings_if_lit_alike: bool = True
 
@@ -116,8 +131,65 @@ def _linear_train_images(data) -> tuple[np.ndarray, np.ndarray | None, bool]:
   return split.images, split.masks, False
 
 
-def measure_diffuse(images, masks, hdr: bool, skip_config: SkipConfig) -> tuple[str, str]:
-  """("diffuse" | "not shown diffuse" | "unsure", why) from the per-image peak ratios."""
+def _erode(mask: np.ndarray) -> np.ndarray:
+  """[H, W] bool minus its boundary pixels (3x3)."""
+  h, w = mask.shape
+  padded = np.pad(mask, 1)
+  out = np.ones_like(mask)
+  for dy in range(3):
+    for dx in range(3):
+      out &= padded[dy:dy + h, dx:dx + w]
+  return out
+
+
+def view_changes(data, images: np.ndarray, masks: np.ndarray) -> np.ndarray:
+  """Relative colour change [P] of hull-surface points between pairs of training views.
+
+  Each view's object pixels (the mask eroded by a pixel) give a point on the visual
+  hull's surface (the ray's entry into the hull, data.train rays narrowed to it);
+  in every other view where that point is in front (its distance agrees with that
+  view's own hull depth there within 1.5 voxels) it is compared with the 3x3 pixels
+  around its projection: |a - b|_1 / mean(|a|_1, |b|_1), the smallest of the nine.
+  """
+  from eval import cameras
+  lo, hi = data.box()
+  voxel = float(np.max((hi - lo) / data.hull.shape[0]))
+  rays, split = data.train.rays, data.train_split
+  near, far = rays["near"][..., 0].astype(np.float64), rays["far"][..., 0]
+  # near is a march step (half a voxel) before the hull grown by one voxel.
+  depth = near + 1.5 * voxel
+  inner = np.stack([_erode(m > 0.5) for m in masks]) & (far > near)
+  n, h, w = inner.shape
+  images = np.asarray(images, np.float64)
+  out = [np.zeros(0)]
+  for i in range(n):
+    points = rays["origins"][i][inner[i]] + depth[i][inner[i]][:, None] * rays["directions"][i][inner[i]]
+    colour = images[i][inner[i]]
+    for j in range(n):
+      if j == i:
+        continue
+      xy, z = cameras.project_points(split.intrinsics[j], split.camera_to_world[j], points)
+      col, row = np.floor(xy[:, 0]).astype(np.int64), np.floor(xy[:, 1]).astype(np.int64)
+      ok = (z > 0) & (col >= 1) & (col < w - 1) & (row >= 1) & (row < h - 1)
+      dist = np.linalg.norm(points - split.camera_to_world[j][:3, 3], axis=-1)
+      ok[ok] &= inner[j][row[ok], col[ok]]
+      ok[ok] &= np.abs(dist[ok] - depth[j][row[ok], col[ok]]) < 1.5 * voxel
+      a, best = colour[ok], np.full(int(ok.sum()), np.inf)
+      for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+          b = images[j][row[ok] + dy, col[ok] + dx]
+          best = np.minimum(best, 2 * np.abs(a - b).sum(-1) / np.maximum(a.sum(-1) + b.sum(-1), 1e-6))
+      out.append(best)
+  return np.concatenate(out)
+
+
+def measure_diffuse(images, masks, hdr: bool, skip_config: SkipConfig, data=None,
+                    lit_alike: bool = False) -> tuple[str, str]:
+  """("diffuse" | "not shown diffuse" | "unsure", why): the peak ratios, then the view changes.
+
+  data (a SceneData with a hull) and lit_alike (the measured images share one lighting)
+  are needed for the view test; without them the answer is at best "unsure".
+  """
   if not hdr:
     lum_max = np.max(images, axis=-1)
     inside = lum_max[masks > 0.5] if masks is not None else lum_max.reshape(-1)
@@ -127,9 +199,23 @@ def measure_diffuse(images, masks, hdr: bool, skip_config: SkipConfig) -> tuple[
   ratios = [peak_ratio(images[k:k + 1], None if masks is None else masks[k:k + 1]) for k in range(len(images))]
   ratio = max(ratios) if ratios else float("inf")
   what = f"largest peak/median luminance over the views {ratio:.2f}{' (HDR)' if hdr else ''}"
-  if ratio < skip_config.diffuse_peak_ratio:
-    return "diffuse", f"{what} < {skip_config.diffuse_peak_ratio}"
-  return "not shown diffuse", f"{what} >= {skip_config.diffuse_peak_ratio}"
+  if ratio >= skip_config.diffuse_peak_ratio:
+    return "not shown diffuse", f"{what} >= {skip_config.diffuse_peak_ratio}"
+  what += f" < {skip_config.diffuse_peak_ratio}"
+  if not lit_alike:
+    return "unsure", f"{what}, but the views are lit differently: view dependence cannot be measured"
+  if data is None or data.hull is None or masks is None:
+    return "unsure", f"{what}, but without masks (a visual hull) view dependence cannot be measured"
+  changes = view_changes(data, images, masks)
+  if changes.size < skip_config.min_view_points:
+    return "unsure", (f"{what}, but only {changes.size} surface points are seen by two views "
+                      f"(< {skip_config.min_view_points}): view dependence not measured")
+  share = float(np.mean(changes > skip_config.view_change_tolerance))
+  what += (f"; {share:.3f} of {changes.size} surface points change colour by more than "
+           f"{skip_config.view_change_tolerance:.0%} between views")
+  if share >= skip_config.diffuse_view_change_share:
+    return "not shown diffuse", f"{what} (>= {skip_config.diffuse_view_change_share})"
+  return "diffuse", f"{what} (< {skip_config.diffuse_view_change_share})"
 
 
 def diffuse_verdict(data, skip_config: SkipConfig) -> tuple[str, str]:
@@ -146,7 +232,9 @@ def diffuse_verdict(data, skip_config: SkipConfig) -> tuple[str, str]:
     if scene.material_class == "standard":
       return "diffuse", "scene is marked material_class='standard' (not measured)"
     return "unsure", "materials unknown and measure_diffuse is off"
-  verdict, why = measure_diffuse(*_linear_train_images(data), skip_config)
+  # The measured images are the frames' own (not an image set): lit alike when the frames are.
+  verdict, why = measure_diffuse(*_linear_train_images(data), skip_config, data=data,
+                                 lit_alike=scene.lit_alike())
   return verdict, f"scene marked {scene.material_class!r}, materials unknown, measured: {why}"
 
 
