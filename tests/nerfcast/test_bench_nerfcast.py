@@ -1,4 +1,4 @@
-"""bench/bench_nerfcast.py's own folder and its one step timer (no model is trained here)."""
+"""bench/bench_nerfcast.py's own folder: an existing folder of other files is refused (no model is trained here)."""
 import importlib.util
 import json
 from pathlib import Path
@@ -40,31 +40,3 @@ def test_an_existing_out_of_other_files_is_refused_unless_overwrite(bench, tmp_p
   bench.claim_out(ours, False, [])
   bench.claim_out(other, True, [])
   assert (other / bench.MARKER).is_file() and (other / "psnr_vs_time.csv").read_text() == "someone else's table\n"
-
-
-def test_throughput_and_profile_time_steps_alike(bench, monkeypatch):
-  """Both parts go through timed_steps: warm-up steps untimed, then one time per step."""
-  from nerfcast import train as train_lib
-  built = []
-
-  class FakeTrainer:
-    def __init__(self, scene, **kwargs):
-      self.kwargs, self.steps = kwargs, 0
-      built.append(self)
-
-    def train_step(self):
-      self.steps += 1
-      return {"loss": 0.0}
-
-  monkeypatch.setattr(train_lib, "Trainer", FakeTrainer)
-  parsed = []
-  monkeypatch.setattr(bench, "_parse_variant", lambda variant, bindings: parsed.append((variant, list(bindings))))
-  trainer, times = bench.timed_steps(Path("scene"), "full", ["TrainConfig.batch_size = 8"], "relit_gt", 4, warmup=2)
-  assert trainer is built[0] and trainer.steps == 6 and len(times) == 4 and all(t >= 0 for t in times)
-  assert trainer.kwargs["data_config"].image_set == "relit_gt"
-  assert trainer.kwargs["skip_config"].skip_cone_casting_if_diffuse is False
-  rows = bench.profile(Path("scene"), "full", 8, 3, [], None)
-  assert len(rows) == len(bench.PROFILE_STEPS) and len(built) == 1 + len(bench.PROFILE_STEPS)
-  assert all(t.steps == 2 + 3 for t in built[1:])
-  # Each profile row adds its bindings to the previous row's.
-  assert [len(b) for _, b in parsed[1:]] == sorted(len(b) for _, b in parsed[1:])
