@@ -1,6 +1,7 @@
 """launch.tables: the rows of Tables 1, 3 and 5, input checks, and a tiny Table 1 end to end
 (a 32 px datagen scene, the shipped relighting model at 2 sampler steps, 4 nerfcast steps,
-two seeds) through launch.sweep, eval.tables and the report."""
+one seed) through launch.sweep, eval.tables and the report. The spread over seeds is
+eval.tables' (tests/eval/test_tables_cli.py::test_spread_over_seeds)."""
 import csv
 import json
 import os
@@ -67,7 +68,7 @@ def test_tiny_table_1_end_to_end(tmp_path):
   datagen.builtin_scene("shiny_demo", scene, size=64, num_train=4, num_test=2, spp=4,  # the model serves 64 px
                         extra_sets=("relit_gt", "relit_perturbed"))
   out = tmp_path / "t1"
-  argv = [sys.executable, "-m", "launch.tables", "--table", "1", "--scenes", str(scene), "--seeds", "0", "1",
+  argv = [sys.executable, "-m", "launch.tables", "--table", "1", "--scenes", str(scene), "--seeds", "0",
           "--out", str(out), "--backend", "local", "--relight_steps", "2", "--gin_configs", *GIN,
           "--gin_bindings", *TINY]
   # The nine jobs compile the same tiny programs: a persistent compilation cache (inherited by
@@ -79,16 +80,15 @@ def test_tiny_table_1_end_to_end(tmp_path):
   table = (out / "tables" / "table.md").read_text()
   for row in tables.rows_of(1):
     assert f"| {row.method} |" in table, row.method
-  assert table.count(" ± ") >= 4 * 3  # the trained rows carry a spread over the two seeds
   rows = list(csv.DictReader(open(out / "tables" / "table.csv")))
   ours = next(r for r in rows if r["scene"] == "mean" and r["method"].startswith("ours"))
-  assert ours["seeds"] == "0 1" and ours["psnr_sd"] != ""
+  assert ours["seeds"] == "0" and float(ours["psnr"]) > 0
   assert "multicolumn{3}{c}{Shiny}" in (out / "tables" / "table.tex").read_text()
   assert "ours beats the floor" in (out / "tables" / "claims.md").read_text()
   # The relit inputs came from the relighting model; the oracle and ours kept their embeddings.
   ours_dir = out / "shiny" / "ours-s0"
   assert json.loads((ours_dir / "relit" / "scene.json").read_text())["provenance"]["relight"]
-  for slug in ("ours-s0", "oracle-s1"):
+  for slug in ("ours-s0", "oracle-s0"):
     info = json.loads((out / "shiny" / slug / "run" / "run_info.json").read_text())
     assert "shading_embedding" in info["model_config"]["appearance"]
     assert not any(s.startswith(("appearance", "cast_reflections")) for s in info["skips"])
@@ -97,4 +97,4 @@ def test_tiny_table_1_end_to_end(tmp_path):
   assert "data:video/webm;base64," in report and "Table 1" in report
   # Rerun: every job is finished, nothing starts again.
   again = subprocess.run(argv, capture_output=True, text=True, timeout=600, env=env)
-  assert again.returncode == 0 and "9 jobs (9 already finished)" in again.stdout
+  assert again.returncode == 0 and "5 jobs (5 already finished)" in again.stdout
