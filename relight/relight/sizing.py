@@ -37,8 +37,16 @@ from relight import train as train_lib
 from relight import unet as unet_lib
 from relight import vae as vae_lib
 
-PAPER = {"image_size": 512, "frames": 64, "compute_dtype": "bfloat16"}
-TINY = {"image_size": 32, "frames": 4, "compute_dtype": "float32"}
+PAPER_GIN = train_lib.GIN_DIR / "paper.gin"  # the paper's settings: the one place they are written
+TINY = {"image_size": 32, "frames": 4, "compute_dtype": "float32"}  # UNetConfig / VAEConfig defaults
+
+
+def _configs(config: str) -> dict:
+  """{"unet", "vae", "image_size", "frames", "compute_dtype"} of the named config:
+  "paper" is gin_configs/relight/paper.gin as the trainer reads it, "tiny" the code defaults."""
+  if config == "paper":
+    return train_lib.configs_from_gin(PAPER_GIN)
+  return dict(TINY, unet=unet_lib.UNetConfig(), vae=vae_lib.VAEConfig())
 
 
 def _bytes(mem, name):
@@ -49,15 +57,15 @@ def unet_train_step(*, config: str = "paper", fsdp: int = 1, frames: int | None 
                     image_size: int | None = None, per_device_batch: int = 1, remat: bool = False):
   """(jitted sharded denoiser step, abstract args, facts) on all of this process's devices.
 
+  config: "paper" (gin_configs/relight/paper.gin) or "tiny" (the code's defaults).
   remat: recompute each UNet block's activations in the backward pass (UNetConfig.remat).
   """
-  preset = dict(PAPER if config == "paper" else TINY)
+  preset = _configs(config)
   frames = frames or preset["frames"]
   image_size = image_size or preset["image_size"]
-  unet_cfg = unet_lib.UNetConfig.paper() if config == "paper" else unet_lib.UNetConfig()
-  if remat:
-    unet_cfg = dataclasses.replace(unet_cfg, remat=True)
-  vae_cfg = vae_lib.VAEConfig.paper() if config == "paper" else vae_lib.VAEConfig()
+  # The flag, not the gin file, decides remat: the report shows what it saves.
+  unet_cfg = dataclasses.replace(preset["unet"], remat=remat)
+  vae_cfg = preset["vae"]
   latent = image_size // vae_cfg.downsampling
   mesh = mesh_lib.make_mesh(None, fsdp)
   batch = per_device_batch * mesh_lib.batch_parallelism(mesh)

@@ -737,6 +737,42 @@ def _progress(enabled, stage_start, stage_end, step, k, stage, decoder_k=None):
   return tqdm(total=stage_end - stage_start, initial=step - stage_start, desc=name, dynamic_ncols=True)
 
 
+GIN_DIR = Path(__file__).resolve().parents[2] / "gin_configs" / "relight"
+
+
+def configs_from_gin(files, bindings=()) -> dict:
+  """What relight gin files (e.g. GIN_DIR / "paper.gin") set, as train would read it.
+
+  Returns {"unet": UNetConfig, "vae": VAEConfig, "image_size", "frames" (the largest
+  stage's), "compute_dtype"}; parameters a file leaves unbound take train's defaults.
+  Clears gin before and after; bad files, bindings or values raise InputError naming them.
+  """
+  import inspect  # noqa: PLC0415
+  from eval.gin_files import bad_value, parse_gin  # noqa: PLC0415
+  files = [str(f) for f in ([files] if isinstance(files, (str, Path)) else files)]
+  defaults = {k: v.default for k, v in inspect.signature(train).parameters.items()}
+
+  def query(name):
+    try:
+      return gin.query_parameter(f"train.{name}")
+    except ValueError:  # not bound in the files
+      return defaults[name]
+
+  with gin.unlock_config():
+    try:
+      parse_gin(files, bindings, bindings_flag="--gin_bindings")
+      try:
+        unet_config, vae_config = unet_lib.UNetConfig(), vae_lib.VAEConfig()
+      except (ValueError, TypeError) as e:
+        raise bad_value(e, files, "--gin_bindings") from None
+      stages = query("stages")
+      stages = [] if stages is gin.REQUIRED else [as_stage(s) for s in stages]
+      return {"unet": unet_config, "vae": vae_config, "image_size": query("image_size"),
+              "frames": max((s.frames for s in stages), default=1), "compute_dtype": query("compute_dtype")}
+    finally:
+      gin.clear_config()
+
+
 def _log(message: str) -> None:
   if jax.process_index() == 0:
     print(f"[relight.train] {message}", file=sys.stderr, flush=True)

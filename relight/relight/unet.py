@@ -44,7 +44,12 @@ from relight import raymap as raymap_lib
 @gin.configurable
 @dataclasses.dataclass(frozen=True)
 class UNetConfig:
-  """UNet widths and layout. Defaults: a tiny CPU model; `paper()` for SD1.5 size."""
+  """UNet widths and layout. Defaults: a tiny CPU model; gin_configs/relight/paper.gin sets SD1.5's.
+
+  The paper's layout there: 320/640/1280/1280, 2 res blocks, attention on the first 3 levels,
+  head dim 64 (SD2 style) instead of SD1.5's 8 heads (same parameter count, and it fits the
+  flash kernels: cuDNN and splash take head dim <= 128), context width 768 as SD1.5's text tokens.
+  """
   latent_channels: int = 8
   channels: tuple[int, ...] = (32, 64)
   attention_levels: tuple[bool, ...] = (True, True)
@@ -74,19 +79,6 @@ class UNetConfig:
   @property
   def downsampling(self):
     return 2 ** (len(self.channels) - 1)
-
-  @classmethod
-  def paper(cls, **overrides):
-    """SD1.5 layout: 320/640/1280/1280, 2 res blocks, attention on the first 3 levels.
-
-    Head dim 64 (SD2 style) instead of SD1.5's 8 heads: same parameter count,
-    and it fits the flash kernels (cuDNN and splash take head dim <= 128).
-    Context width 768 as SD1.5's text tokens.
-    """
-    kw = dict(channels=(320, 640, 1280, 1280), attention_levels=(True, True, True, False),
-              num_res_blocks=2, head_dim=64, norm_groups=32, context_dim=768)
-    kw.update(overrides)
-    return cls(**kw)
 
 
 def timestep_embedding(t, dim, max_period=10000.0):

@@ -23,7 +23,10 @@ LOGVAR_RANGE = (-30.0, 20.0)  # SD's clamp: keeps exp(logvar) finite
 @gin.configurable
 @dataclasses.dataclass(frozen=True)
 class VAEConfig:
-  """Widths per level; len(channels) - 1 downsamplings (4 levels -> factor 8, 3 -> 4)."""
+  """Widths per level; len(channels) - 1 downsamplings (4 levels -> factor 8, 3 -> 4).
+
+  gin_configs/relight/paper.gin sets SD's autoencoder: 128/256/512/512, 2 res blocks.
+  """
   channels: tuple[int, ...] = (32, 64, 64, 64)
   num_res_blocks: int = 1
   latent_channels: int = 8
@@ -39,13 +42,6 @@ class VAEConfig:
   @property
   def downsampling(self):
     return 2 ** (len(self.channels) - 1)
-
-  @classmethod
-  def paper(cls, **overrides):
-    """SD's autoencoder widths 128/256/512/512, 2 res blocks, 8 latent channels."""
-    kw = dict(channels=(128, 256, 512, 512), num_res_blocks=2, norm_groups=32)
-    kw.update(overrides)
-    return cls(**kw)
 
 
 class VAEResBlock(nnx.Module):

@@ -44,3 +44,17 @@ def test_remat_option_recomputes_the_forward_pass():
   # fwd + bwd ~ 3 forwards; recomputing the forward adds up to one more: ratio in (1, 4/3].
   assert 1.05 < ratio < 1.4, ratio
   assert "remat" in sizing.summary(remat)
+
+
+@pytest.mark.slow  # traces the paper UNet and its optimizer state abstractly (~10 s CPU)
+def test_paper_sizing_reads_the_paper_gin():
+  """`config="paper"` is gin_configs/relight/paper.gin: SD1.5's UNet (its parameter count, an
+  outside number), 64 views of 512 px as 64 x 64 latents, bf16; remat is the flag's, not the file's."""
+  from test_unet import OUR_DELTA, SD15_UNET_PARAMS  # noqa: PLC0415
+  _, _, facts, _ = sizing.unet_train_step(config="paper")
+  assert facts["unet_params"] == SD15_UNET_PARAMS + OUR_DELTA
+  assert (facts["image_size"], facts["frames"], facts["latent_hw"]) == (512, 64, [64, 64])
+  assert facts["compute_dtype"] == "bfloat16" and facts["unet_config"]["remat"] is False
+  assert facts["state_bytes_total"] == 16 * facts["unet_params"]
+  _, _, remat, _ = sizing.unet_train_step(config="paper", frames=8, remat=True)
+  assert remat["unet_config"]["remat"] is True and remat["frames"] == 8

@@ -7,6 +7,7 @@ from flax import nnx
 
 from relight import losses
 from relight import schedule as sched
+from relight import train
 from relight.unet import MultiviewUNet, UNetConfig, count_params, host_init
 
 # Stable Diffusion 1.5's UNet has 859,520,964 parameters (4 in/out latent
@@ -22,7 +23,10 @@ OUR_DELTA = ((23 - 4) * 9 * 320            # conv_in kernel
 
 @pytest.mark.slow
 def test_paper_config_is_sd15_sized_without_allocation():
-  assert count_params(UNetConfig.paper()) == SD15_UNET_PARAMS + OUR_DELTA
+  """gin_configs/relight/paper.gin (the one place the paper's sizes are written), read as the
+  trainer reads it, builds SD1.5's UNet: the parameter count is SD1.5's, not a number of ours."""
+  paper = train.configs_from_gin(train.GIN_DIR / "paper.gin")["unet"]
+  assert count_params(paper) == SD15_UNET_PARAMS + OUR_DELTA
 
 
 def _batch(rng, b, n, h=8, w=8, c=8):

@@ -7,6 +7,7 @@ import pytest
 from flax import nnx
 
 from relight import losses
+from relight import train
 from relight import vae as vae_lib
 from relight.unet import host_init
 
@@ -33,7 +34,7 @@ def test_encode_decode_shapes_and_downsampling(vae, images):
   mean, logvar = nnx.eval_shape(lambda m, x: m.encode(x), vae, jnp.asarray(images))
   assert mean.shape == logvar.shape == (4, 4, 4, 8)  # 32 / 8, 8 channels
   assert nnx.eval_shape(lambda m, z: m.decode(z), vae, mean).shape == images.shape
-  assert CFG.downsampling == 8 and vae_lib.VAEConfig.paper().latent_channels == 8
+  assert CFG.downsampling == 8
   with pytest.raises(ValueError, match="divisible by 8"):
     vae.encode(jnp.zeros((1, 20, 32, 3)))
 
@@ -41,13 +42,26 @@ def test_encode_decode_shapes_and_downsampling(vae, images):
 def test_three_levels_downsample_by_four():
   """The CPU-scale layout: 64 px -> 16 x 16 latents; the factor follows the level count."""
   cfg = vae_lib.VAEConfig(channels=(8, 16, 16), norm_groups=8, mid_attention=False)
-  assert cfg.downsampling == 4 and vae_lib.VAEConfig.paper().downsampling == 8
+  assert cfg.downsampling == 4
   model = nnx.eval_shape(lambda: vae_lib.KLAutoencoder(cfg, rngs=nnx.Rngs(0)))
   mean, _ = nnx.eval_shape(lambda m, x: m.encode(x), model, jnp.zeros((2, 64, 64, 3)))
   assert mean.shape == (2, 16, 16, 8)
   assert nnx.eval_shape(lambda m, z: m.decode(z), model, mean).shape == (2, 64, 64, 3)
   with pytest.raises(ValueError, match="divisible by 4"):
     nnx.eval_shape(lambda m, x: m.encode(x), model, jnp.zeros((1, 30, 32, 3)))
+
+
+def test_paper_gin_builds_sds_autoencoder_layout():
+  """gin_configs/relight/paper.gin, read as the trainer reads it: 512 px images to 64 x 64 x 8
+  latents and back (the paper's layout), traced abstractly (no parameter allocated)."""
+  paper = train.configs_from_gin(train.GIN_DIR / "paper.gin")
+  assert paper["image_size"] == 512
+  model = nnx.eval_shape(lambda: vae_lib.KLAutoencoder(paper["vae"], rngs=nnx.Rngs(0)))
+  mean, logvar = nnx.eval_shape(lambda m, x: m.encode(x), model, jnp.zeros((1, 512, 512, 3)))
+  assert mean.shape == logvar.shape == (1, 64, 64, 8)
+  assert nnx.eval_shape(lambda m, z: m.decode(z), model, mean).shape == (1, 512, 512, 3)
+  # The denoiser's latents are the autoencoder's.
+  assert paper["unet"].latent_channels == paper["vae"].latent_channels
 
 
 def test_kl_matches_closed_form_and_logvar_is_bounded():
