@@ -39,6 +39,8 @@ ROOT = Path(__file__).resolve().parents[1]
 EXTRA_GIN_FILES: list[str] = []  # --quick adds the tiny test model
 
 
+BENCH_MARKERS = ("bench_nerfcast.json", "psnr_vs_time.csv")  # written first; the csv: folders from before
+
 def _parse_variant(variant: str, extra_bindings=()):
   from nerfcast import train as train_lib
   train_lib.parse_gin([str(ROOT / "gin_configs/nerfcast/cpu_small.gin"), *EXTRA_GIN_FILES,
@@ -240,6 +242,8 @@ def main(argv=None) -> int:
   parser.add_argument("--throughput_only", action="store_true", help="part 1 only")
   parser.add_argument("--gin_bindings", nargs="*", default=[], help="extra bindings for every run")
   parser.add_argument("--out", default=str(ROOT / "runs" / "bench_nerfcast"))
+  parser.add_argument("--overwrite", action="store_true",
+                      help="write into an existing --out that is not this bench's folder")
   args = parser.parse_args(argv)
   budgets = sorted(float(b) for b in args.budgets.split(","))
   size, batch, steps = args.size, args.batch, args.steps
@@ -255,7 +259,13 @@ def main(argv=None) -> int:
     if v not in VARIANT_FILES:
       raise SystemExit(f"unknown variant {v!r}; choose from {sorted(VARIANT_FILES)}")
   out = Path(args.out)
-  out.mkdir(parents=True, exist_ok=True)
+  # New, empty, or this bench's own folder (its scenes are reused): never someone else's files.
+  from eval.atomic import claim_output_dir
+  from eval.errors import run_cli
+  def claim():
+    claim_output_dir(out, BENCH_MARKERS, args.overwrite, {"command": "bench_nerfcast"})
+  if run_cli(claim):
+    return 2
   import logging
   logging.basicConfig(level=logging.WARNING)
   import jax

@@ -35,6 +35,8 @@ HELDOUT_GIN = ROOT / "gin_configs" / "datagen" / "heldout_relight.gin"
 HELDOUT_LIGHTS = ROOT / "bench" / "data" / "heldout_lights"
 
 
+BENCH_MARKERS = ("bench_relight_quality.json", "results.md")  # written first; results.md: folders from before
+
 def render_heldout(out: Path) -> Path:
   """The held-out dataset folder (rendered once; datagen resumes a partial one)."""
   if (out / "manifest.json").exists():
@@ -114,7 +116,15 @@ def main(argv=None) -> int:
   p.add_argument("--sampler", default="ddim", choices=("ddim", "dpmpp2m"))
   p.add_argument("--out", type=Path, default=ROOT / "runs" / "bench_relight_quality")
   p.add_argument("--quick", action="store_true", help="N = 1 and 8 only, the default steps only")
+  p.add_argument("--overwrite", action="store_true", help="write into an existing --out that is not this bench's folder")
   a = p.parse_args(argv)
+  # New, empty, or this bench's own folder (its rendered held-out set is reused): never someone else's files.
+  from eval.atomic import claim_output_dir
+  from eval.errors import run_cli
+  def claim():
+    claim_output_dir(a.out, BENCH_MARKERS, a.overwrite, {"command": "bench_relight_quality"})
+  if run_cli(claim):
+    return 2
   from relight import cli as relight_cli
   from relight import baselines
   from relight.heldout import to_unit

@@ -110,6 +110,11 @@ def w(tmp_path_factory):
   p["user_scene"] = root / "user_scene"  # a scene.json someone else wrote
   p["user_scene"].mkdir()
   (p["user_scene"] / "scene.json").write_text(json.dumps({"format": "theirs", "note": "keep"}))
+  p["user_imgs"] = root / "user_imgs"  # someone's downscaled copies where an import would write its own
+  (p["user_imgs"] / "images_2").mkdir(parents=True)
+  (p["user_imgs"] / "images_2" / "000.png").write_bytes(b"their own picture")
+  p["sizing_notes"] = root / "notes.json"  # a JSON file that is not a sizing report
+  p["sizing_notes"].write_text(json.dumps({"todo": "size the pod"}))
   p["file"] = root / "afile.txt"
   p["file"].write_text("a regular file")
   p["empty"] = root / "empty_dir"
@@ -188,6 +193,7 @@ def w(tmp_path_factory):
 S = "{scene}"
 D, E, I, R, N, C, L = "datagen", "eval", "importers", "relight", "nerfcast.train", "render_cli", "launch.demo"
 T = "relight.train"
+BN, BQ = "bench/bench_nerfcast.py", "bench/bench_relight_quality.py"
 TINY_TRAIN = str(REPO / "gin_configs/relight/tiny_cpu.gin")
 GOOD_DG = ["--gin_param", "SceneConfig.num_train = 1", "--gin_param", "SceneConfig.num_test = 0",
            "--gin_param", "SceneConfig.resolution = 8", "--gin_param", "SceneConfig.spp = 1"]
@@ -204,6 +210,10 @@ CASES = [
                             "{missing}"], "missing", ["--gin_bindings", "datset"]),
     ("rt-dataset-missing", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{missing}'",
                                "--out", "{missing}"], "missing", ["{missing}", "neither a dataset"]),
+    ("rt-out-user", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{scene}'", "--out",
+                        "{user}"], "user", ["{user}", "--overwrite"]),
+    ("rt-out-file", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{scene}'", "--out",
+                        "{file}"], "file", ["{file}", "not a folder"]),
     ("rt-dataset-not-scenes", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{user}'",
                                   "--out", "{missing}"], "missing", ["{user}"]),
     # datagen: numbers, names, outputs
@@ -270,6 +280,10 @@ CASES = [
      "missing", ["--gin_param", "num_objects"]),
     ("dg-dataset-objects-text", D, ["dataset", "--gin_param", "DatasetConfig.num_objects = 'many'", "--out",
                                     "{missing}"], "missing", ["--gin_param", "num_objects"]),
+    ("dg-dataset-out-user", D, ["dataset", "--gin_param", "DatasetConfig.num_objects = 1", "--out", "{user}"],
+     "user", ["{user}", "--overwrite"]),
+    ("dg-dataset-out-foreign-scene", D, ["dataset", "--gin_param", "DatasetConfig.num_objects = 1", "--out",
+                                         "{user_scene}"], "user_scene", ["{user_scene}", "dataset_config.json"]),
     ("dg-dataset-out-file", D, ["dataset", "--gin_param", "DatasetConfig.num_objects = 1", "--out", "{file}"],
      "file", ["{file}"]),
     ("dg-manifest-missing", D, ["manifest", "{missing}"], "missing", ["{missing}", "not a datagen dataset"]),
@@ -302,6 +316,11 @@ CASES = [
                                  "make_protocol.name = 'fulll'"], "missing", ["fulll"]),
     ("ev-protocol", E, ["--scene", S, "--pred", "m={preds_small}", "--out", "{missing}", "--protocol", "best"],
      "missing", ["--protocol"]),
+    ("ev-out-user", E, ["--scene", S, "--pred", "m={preds_small}", "--out", "{user}"], "user",
+     ["{user}", "--overwrite"]),
+    ("ev-out-foreign-scene", E, ["--scene", S, "--pred", "m={preds_small}", "--out", "{user_scene}"], "user_scene",
+     ["{user_scene}", "--overwrite"]),
+    ("ev-combine-out-user", E, ["--combine", "{garbage_json}", "--out", "{user}"], "user", ["{user}", "--overwrite"]),
     ("ev-out-file", E, ["--scene", S, "--pred", "m={preds_small}", "--out", "{file}"], "file", ["{file}"]),
     ("ev-out-under-file", E, ["--scene", S, "--pred", "m={preds_small}", "--out", "{file}/eval"], "file",
      ["{file}", "is a file"]),
@@ -359,6 +378,8 @@ CASES = [
      ["{navi_q0}/annotations.json", "q is zero"]),
     ("im-navi-out-foreign-scene", I, ["navi", "{navi}", "--out", "{user_scene}"], "user_scene",
      ["{user_scene}/scene.json", "--overwrite"]),
+    ("im-navi-downscale-over-user-images", I, ["navi", "{navi}", "--out", "{user_imgs}", "--downscale", "2"],
+     "user_imgs", ["{user_imgs}/images_2", "--overwrite"]),
     ("im-out-unwritable", I, ["navi", "{navi}", "--out", f"{UNWRITABLE}/scene"], None, [UNWRITABLE]),
     ("im-layout", I, ["colmap", "{navi}", "--out", "{missing}"], "missing", ["layout"]),
     # relight.cli
@@ -396,6 +417,8 @@ CASES = [
     ("rl-size-frames-1", R, ["size", "--frames", "1", "--out", "{missing}.json"], "missing", ["--frames"]),
     ("rl-size-config", R, ["size", "--config", "huge", "--out", "{missing}.json"], "missing", ["--config"]),
     ("rl-size-out-folder", R, ["size", "--config", "tiny", "--out", "{user}"], "user", ["{user}", "is a folder"]),
+    ("rl-size-out-not-a-report", R, ["size", "--config", "tiny", "--out", "{sizing_notes}"], "sizing_notes",
+     ["{sizing_notes}", "not a sizing report"]),
     ("rl-no-command", R, [], None, ["command"]),
     # nerfcast.train
     ("nc-scene-missing", N, ["--scene", "{missing}", "--out", "{missing}_run", "--no_progress"], "missing",
@@ -426,6 +449,8 @@ CASES = [
     ("nc-image-set", N, [*NC, "--image_set", "relit_gtt", "--out", "{missing}"], "missing",
      ["{scene}/scene.json", "relit_gtt"]),
     ("nc-out-file", N, [*NC, "--out", "{file}"], "file", ["{file}"]),
+    ("nc-out-user", N, [*NC, "--out", "{user}"], "user", ["{user}", "--overwrite"]),
+    ("nc-out-foreign-scene", N, [*NC, "--out", "{user_scene}"], "user_scene", ["{user_scene}", "run_info.json"]),
     ("nc-out-unwritable", N, [*NC, "--out", f"{UNWRITABLE}/run"], None, [UNWRITABLE]),
     ("nc-resume-other-model", N, [*NC, "--out", "{otherrun}"], "otherrun",
      ["{otherrun}", "cannot resume", "grid_levels"]),
@@ -447,6 +472,12 @@ CASES = [
     ("demo-steps-0", L, ["--out", "{missing}", "--steps", "0"], "missing", ["--steps"]),
     ("demo-batch-0", L, ["--out", "{missing}", "--batch_size", "-1"], "missing", ["--batch_size"]),
     ("demo-out-file", L, ["--out", "{file}"], "file", ["{file}"]),
+    ("demo-out-user", L, ["--out", "{user}"], "user", ["{user}", "--overwrite"]),
+    # benches that write a folder
+    ("bench-nerfcast-out-user", BN, ["--out", "{user}"], "user", ["{user}", "--overwrite"]),
+    ("bench-nerfcast-out-file", BN, ["--out", "{file}"], "file", ["{file}", "not a folder"]),
+    ("bench-relight-quality-out-user", BQ, ["--checkpoint", str(SHIPPED_EXPORT), "--out", "{user}"], "user",
+     ["{user}", "--overwrite"]),
 ]
 
 # Real entry points (python -m ...): the exit code and message must reach the shell.
@@ -476,6 +507,12 @@ def _main(cli: str):
     from launch.demo import main
   elif cli == T:
     from relight.train import main
+  elif cli in (BN, BQ):  # scripts, not modules: loaded from their files
+    import importlib.util  # noqa: PLC0415
+    spec = importlib.util.spec_from_file_location(Path(cli).stem, REPO / cli)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    main = module.main
   else:
     from nerfcast.render_cli import main
   return main

@@ -42,7 +42,9 @@ def main(argv=None) -> int:
   p.add_argument("--spp", type=int_at_least(1), default=None, help="samples per pixel")
   p = sub.add_parser("dataset", help="render (a shard of) a relighting training set; resumable")
   _gin_args(p)
-  p.add_argument("--out", required=True, help="dataset folder")
+  p.add_argument("--out", required=True, help="dataset folder (new, empty, or a dataset to resume)")
+  p.add_argument("--overwrite", action="store_true",
+                 help="write into an existing --out that is not a datagen dataset (nothing there is deleted)")
   p.add_argument("--shard", type=int_at_least(0), default=0, help="this host's shard, in [0, --num-shards)")
   p.add_argument("--num-shards", "--num_shards", type=int_at_least(1), default=1)
   p.add_argument("--max-scenes", type=int_at_least(1), default=None, help="stop after rendering this many scenes")
@@ -75,7 +77,7 @@ def _run(args) -> int:
     from datagen.dataset import render_dataset  # noqa: PLC0415
     cfg, text = config_lib.from_gin(args.gin_file or None, args.gin_param, kind=config_lib.DatasetConfig, with_text=True)
     manifest = render_dataset(cfg, args.out, args.shard, args.num_shards, progress=not args.no_progress,
-                              gin_text=text, max_scenes=args.max_scenes)
+                              gin_text=text, max_scenes=args.max_scenes, overwrite=args.overwrite)
     print(f"{args.out}: {len(manifest['scenes'])} complete scenes in the manifest")
   elif args.command == "manifest":
     from datagen.dataset import write_manifest  # noqa: PLC0415

@@ -28,7 +28,7 @@ import numpy as np
 
 from datagen.config import DatasetConfig, SceneConfig
 from datagen.scene_writer import COMPLETE_MARKER, write_scene
-from eval.atomic import atomic_write_text
+from eval.atomic import atomic_write_text, check_output_dir
 from eval.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -83,9 +83,12 @@ def _clean_stale(scenes_dir: Path, sid: str) -> None:
 
 
 def render_dataset(config, out_dir, shard: int = 0, num_shards: int = 1, *, renderer=None,
-                   progress: bool = True, gin_text: str | None = None, max_scenes: int | None = None) -> dict:
+                   progress: bool = True, gin_text: str | None = None, max_scenes: int | None = None,
+                   overwrite: bool = False) -> dict:
   """Renders this shard's scenes that are not finished; returns the manifest.
 
+  out_dir must be new, empty, or a dataset folder (its CONFIG_FILE, written first) unless
+  overwrite (then the dataset is written into it; nothing there is removed).
   max_scenes: stop after rendering this many (tests and smoke runs).
   """
   if isinstance(config, DatasetConfig):
@@ -98,8 +101,10 @@ def render_dataset(config, out_dir, shard: int = 0, num_shards: int = 1, *, rend
     raise ValueError(f"shard must be in [0, num_shards), got shard={shard}, num_shards={num_shards}")
   root = Path(out_dir)
   scenes_dir = root / "scenes"
-  scenes_dir.mkdir(parents=True, exist_ok=True)
-  _check_or_write_config(root, cfg)
+  check_output_dir(root, CONFIG_FILE, overwrite, overwrite_does="write the dataset into it")
+  root.mkdir(parents=True, exist_ok=True)
+  _check_or_write_config(root, cfg)  # first: marks the folder as a dataset (other shards, reruns)
+  scenes_dir.mkdir(exist_ok=True)
   if gin_text is not None:  # the run's resolved gin config, next to its outputs
     atomic_write_text(root / GIN_FILE, gin_text)
   mine = [e for e in plan(cfg) if e["index"] % num_shards == shard]

@@ -72,25 +72,42 @@ def check_output_file(path) -> None:
   _check_parents(path)
 
 
-def check_output_dir(path, marker: str, overwrite: bool = False) -> None:
+def check_output_dir(path, marker, overwrite: bool = False, *, overwrite_does: str = "replace it") -> None:
   """Refuses an output folder we may not replace; call before any expensive work.
 
-  `path` may be replaced when it does not exist, is an empty folder, is a
-  finished output of the same command (holds `marker`, which that command
-  writes last), or when overwrite is set. Anything else (a folder of someone
-  else's files, an unfinished one, a regular file) raises InputError naming it:
-  we never delete what we did not write.
+  `path` may be used when it does not exist, is an empty folder, is an output of
+  the same command (holds `marker`, or one of several markers: a name that command
+  writes, last for a finished output or first for a resumable one), or when
+  overwrite is set. Anything else (a folder of someone else's files, an
+  unfinished one, a regular file) raises InputError naming it: we never delete
+  or write over what we did not write. overwrite_does: what --overwrite would do.
   """
   path = Path(path)
+  markers = (marker,) if isinstance(marker, str) else tuple(marker)
   if not os.path.lexists(path):
     _check_parents(path)
     return
   if not path.is_dir() or path.is_symlink():
     raise InputError(path, "output path exists and is not a folder; choose another --out")
-  if overwrite or (path / marker).is_file() or not any(path.iterdir()):
+  if overwrite or any(os.path.lexists(path / m) for m in markers) or not any(path.iterdir()):
     return
-  raise InputError(path, f"output folder exists and is not a finished output of this command "
-                         f"(no {marker}); choose another --out, or pass --overwrite to replace it")
+  raise InputError(path, f"output folder exists and is not an output of this command "
+                         f"(no {' or '.join(markers)}); choose another --out, or pass --overwrite to "
+                         f"{overwrite_does}")
+
+
+def claim_output_dir(path, marker, overwrite: bool = False, marker_data: dict | None = None, *,
+                     overwrite_does: str = "write into it") -> Path:
+  """For outputs written into place over time (a run, a dataset, a pipeline): refuses
+  `path` as check_output_dir does, then makes it and writes `marker` (the first of
+  several) into it at once, so that a rerun recognises the folder as its own (resumes)."""
+  path = Path(path)
+  markers = (marker,) if isinstance(marker, str) else tuple(marker)
+  check_output_dir(path, markers, overwrite, overwrite_does=overwrite_does)
+  path.mkdir(parents=True, exist_ok=True)
+  if not os.path.lexists(path / markers[0]):
+    atomic_write_text(path / markers[0], json.dumps(marker_data or {}, indent=1, sort_keys=True))
+  return path
 
 
 @contextlib.contextmanager

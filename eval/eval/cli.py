@@ -11,7 +11,9 @@ computed in sRGB display space against the ground truth loaded as sRGB.
 Outputs (each file written atomically, results.json last; nothing is written if any input is
 bad): results.json (per-image and mean metrics per method, the protocol), table.md, table.csv,
 table.tex (eval.tables), config.gin (the resolved gin config), grid.png (ground truth, each
-method and its error map for the first test frames; --no-grid skips it).
+method and its error map for the first test frames; --no-grid skips it), and eval_info.json last
+(what was evaluated). An existing --out must be empty or an earlier output of eval.cli, unless
+--overwrite (files of the same name are replaced; nothing else is touched).
 """
 import argparse
 import datetime
@@ -34,6 +36,8 @@ from eval.gin_files import bad_value, parse_gin
 
 RESULTS_FORMAT = "mvrelight-eval-results"
 RESULTS_VERSION = 1
+EVAL_INFO = "eval_info.json"  # written last: the folder is a finished output of eval.cli
+OUT_MARKERS = (EVAL_INFO, "results.json")  # results.json: outputs from before EVAL_INFO
 PRED_SUFFIXES = (".png", ".exr")
 
 
@@ -150,14 +154,16 @@ def table_files(results: list[dict]) -> dict:
           "table.tex": tables.latex(results)}
 
 
-def write_outputs(out: Path, files: dict) -> None:
-  """Writes each file atomically; results.json last, so its presence means a complete set."""
+def write_outputs(out: Path, files: dict, info: dict) -> None:
+  """Writes each file atomically; results.json, then EVAL_INFO (`info`) last, so EVAL_INFO's
+  presence means a complete set, and marks the folder as eval's own (a rerun may write into it)."""
   names = sorted(files, key=lambda n: n == "results.json")
   for name in names:
     if isinstance(files[name], bytes):
       atomic_write_bytes(out / name, files[name])
     else:
       atomic_write_text(out / name, files[name])
+  atomic_write_text(out / EVAL_INFO, json.dumps(info, indent=1, sort_keys=True) + "\n")
 
 
 def load_results(path) -> dict:
@@ -182,7 +188,10 @@ def build_parser():
                  help="a method's prediction folder (repeatable)")
   p.add_argument("--combine", nargs="+", type=Path, metavar="RESULTS_JSON",
                  help="instead of evaluating: tabulate several scenes' results.json")
-  p.add_argument("--out", type=Path, required=True, help="output folder")
+  p.add_argument("--out", type=Path, required=True,
+                 help="output folder: new, empty, or an earlier output of eval.cli (files of the same name are replaced)")
+  p.add_argument("--overwrite", action="store_true",
+                 help="write into an existing --out that is not an output of eval.cli (files of the same name are replaced)")
   p.add_argument("--protocol", choices=sorted(protocol_lib.PROTOCOLS), default=None,
                  help="evaluation protocol preset (default: full, or the gin binding)")
   p.add_argument("--align", choices=protocol_lib.ALIGN_MODES, default=None,
@@ -204,7 +213,8 @@ def _run(args) -> int:
   # A fresh config per call (main() also runs in-process from tests and other stages); gin
   # files may `include` paths relative to the checkout root.
   parse_gin(args.gin_file, args.gin_param, search_root=Path(__file__).resolve().parents[2])
-  check_output_dir(args.out, "results.json", overwrite=True)  # a file in the way, an unwritable parent
+  # A folder of someone else's files is refused (its table.md would be replaced), an unwritable parent too.
+  check_output_dir(args.out, OUT_MARKERS, args.overwrite, overwrite_does="write into it")
   if args.combine:
     if args.scene or args.pred:
       raise InputError(args.out, "--combine takes results files, not --scene/--pred")
@@ -226,7 +236,9 @@ def _run(args) -> int:
       files["grid.png"] = error_grid(images["gt"], images["preds"], images["names"])
     files["results.json"] = json.dumps(results, indent=1) + "\n"
   files["config.gin"] = gin.operative_config_str()
-  write_outputs(args.out, files)
+  info = ({"command": "eval.cli --combine", "inputs": [str(p) for p in args.combine]} if args.combine
+          else {"command": "eval.cli", "scene": str(args.scene), "methods": [m for m, _ in args.pred]})
+  write_outputs(args.out, files, info)
   print(files["table.md"])
   return 0
 

@@ -51,11 +51,21 @@ def _read_json(path: Path):
     raise InputError(path, f"cannot parse JSON ({e})") from None
 
 
-def check_out(out: Path, importer: str, overwrite: bool = False) -> None:
-  """Refuses an `out` whose scene.json another tool (or person) wrote, unless overwrite."""
+def check_out(out: Path, importer: str, overwrite: bool = False, writes=()) -> None:
+  """Refuses an `out` whose scene.json another tool (or person) wrote, unless overwrite.
+
+  writes: the folders under `out` the import writes images into (downscaled copies): one that
+  exists where there is no scene.json of ours holds someone else's files, refused too.
+  """
   check_output_dir(out, SCENE_FILE, overwrite=True)  # a file in the way, an unwritable parent
   scene_file = out / SCENE_FILE
-  if overwrite or not scene_file.exists():
+  if overwrite:
+    return
+  if not scene_file.exists():
+    for sub in writes:
+      if (out / sub).exists():
+        raise InputError(out / sub, f"exists and holds no import of the {importer} importer (no {SCENE_FILE} "
+                                    "beside it); choose another --out, or pass --overwrite to write into it")
     return
   try:
     written_by = json.loads(scene_file.read_text()).get("provenance", {}).get("importer")
@@ -182,7 +192,7 @@ def import_navi(src, out=None, *, reference: int = 0, downscale: int = 1, overwr
   """Imports one NAVI scene folder (e.g. `<object>/wild_set`); writes out/scene.json."""
   src = Path(src)
   out = Path(out) if out is not None else src
-  check_out(out, "navi", overwrite)
+  check_out(out, "navi", overwrite, [f"images_{downscale}", f"masks_{downscale}"] if downscale > 1 else ())
   ann_path = src / "annotations.json"
   annotations = _read_json(ann_path)
   if not isinstance(annotations, list) or not annotations:

@@ -12,7 +12,8 @@
 4. eval scores every method (and a nearest-training-view floor), prints the table and
    writes `report.html` (tables, image grid, PSNR-against-time plots in one file).
 
-Every step is resumable: rerunning the command skips what finished.
+Every step is resumable: rerunning the command skips what finished. An existing --out
+that is not a demo folder (no demo.json) is refused unless --overwrite.
 """
 from __future__ import annotations
 
@@ -21,11 +22,13 @@ import sys
 import time
 from pathlib import Path
 
+from eval.atomic import claim_output_dir
 from eval.errors import InputError, int_at_least, run_cli
 from launch.steps import StepFailed, python_module, run_step
 
 REPO = Path(__file__).resolve().parents[2]
 CHECKPOINT = REPO / "relight" / "checkpoints" / "cpu64"
+DEMO_MARKERS = ("demo.json", ".steps")  # written first; .steps: demo folders from before demo.json
 
 
 def main(argv=None) -> int:
@@ -38,6 +41,8 @@ def main(argv=None) -> int:
   p.add_argument("--steps", type=int_at_least(1), default=600, help="nerfcast steps per run (CPU demo scale)")
   p.add_argument("--batch_size", type=int_at_least(1), default=1024, help="nerfcast rays per step")
   p.add_argument("--checkpoint", type=Path, default=CHECKPOINT, help="relighting model checkpoint")
+  p.add_argument("--overwrite", action="store_true",
+                 help="write into an existing --out that is not a demo folder (files of the same name are replaced)")
   args = p.parse_args(argv)
   return run_cli(lambda: _run(args))
 
@@ -46,6 +51,8 @@ def _run(args) -> int:
   out = args.out.resolve()
   if out.exists() and not out.is_dir():
     raise InputError(out, "--out is a file; the demo writes a folder")
+  # New, empty, or a demo folder (resumed: finished steps are skipped); never someone else's files.
+  claim_output_dir(out, DEMO_MARKERS, args.overwrite, {"command": "launch.demo"})
   try:
     return _pipeline(args, out)
   except StepFailed as e:  # the step's own error is in its log, quoted in the message
@@ -98,7 +105,7 @@ def _pipeline(args, out: Path) -> int:
 
   from eval import cli as eval_cli
   preds = [f"{m}={d}" for m, d in methods.items()]
-  args_eval = ["--scene", str(scene_dir), "--out", str(out / "eval")]
+  args_eval = ["--scene", str(scene_dir), "--out", str(out / "eval"), "--overwrite"]  # the demo's own folder
   for spec in preds:
     args_eval += ["--pred", spec]
   print("\n== eval: test views of the built-in scene ==")

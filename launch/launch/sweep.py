@@ -220,7 +220,8 @@ def run_job(job: Job, settings: Settings) -> Path:
     preds = _predict(job, settings, folder)
     protocol_gin = REPO / "gin_configs" / "eval" / PROTOCOL_GIN[settings.protocol]
     run_step(folder, "eval", python_module("eval.cli", "--scene", job.scene, "--pred", f"{job.label}={preds}",
-                                           "--out", folder / "eval", "--gin_file", protocol_gin),
+                                           "--out", folder / "eval", "--gin_file", protocol_gin,
+                                           "--overwrite"),  # the job's own folder (locked): a killed eval's rerun
              outputs=[results_path(settings, job)])
   return results_path(settings, job)
 

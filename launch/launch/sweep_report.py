@@ -235,7 +235,8 @@ def write_tables_and_report(out: Path, *, turntable: str | None = None, title: s
     path = tables / "scenes" / f"{res['scene']['name']}.json"
     atomic_write_text(path, json.dumps(res, indent=1))
     scene_files.append(path)
-  code = eval_cli.main(["--combine", *map(str, scene_files), "--out", str(tables)])
+  # tables/ is the sweep's own folder (its scenes/ written just above): --overwrite writes into it.
+  code = eval_cli.main(["--combine", *map(str, scene_files), "--out", str(tables), "--overwrite"])
   if code:
     raise InputError(tables, "eval could not combine the sweep's results")
   figures, videos, missing = [], [], []

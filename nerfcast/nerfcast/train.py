@@ -45,7 +45,7 @@ import orbax.checkpoint as ocp
 from flax import nnx
 from tqdm import tqdm
 
-from eval.atomic import atomic_path, atomic_write_text
+from eval.atomic import atomic_path, atomic_write_text, check_output_dir
 from eval import metrics as eval_metrics
 from eval import gin_files
 from eval.errors import InputError, run_cli
@@ -396,17 +396,18 @@ def check_resume_config(run_dir: Path, info: dict) -> None:
                      + "; ".join(differ) + "); use a new --out, or the run's own config (config.gin)")
 
 
-def train(scene_dir, run_dir, *, image_set: str | None = None, progress: bool = True) -> dict:
+def train(scene_dir, run_dir, *, image_set: str | None = None, progress: bool = True,
+          overwrite: bool = False) -> dict:
   """A full run from the parsed gin config; resumes from run_dir's checkpoints if present.
 
   Returns the final test metrics (empty without test frames, or when a SIGTERM stopped
   the run: it then writes a checkpoint after the step under way and returns).
   """
   with StopFlag() as stop:
-    return _train(scene_dir, run_dir, image_set, progress, stop)
+    return _train(scene_dir, run_dir, image_set, progress, stop, overwrite)
 
 
-def _train(scene_dir, run_dir, image_set, progress, stop: StopFlag) -> dict:
+def _train(scene_dir, run_dir, image_set, progress, stop: StopFlag, overwrite: bool = False) -> dict:
   run_dir = Path(run_dir)
   configs = configs_from_gin(image_set)
   data_config = configs["data"]
@@ -418,11 +419,15 @@ def _train(scene_dir, run_dir, image_set, progress, stop: StopFlag) -> dict:
   info = run_info(trainer, scene_dir)
   # A resumed run must be the same run: compare before anything in run_dir is touched.
   check_resume_config(run_dir, info)
+  # New, empty, or a run (its RUN_INFO, written first): never write over someone else's files.
+  # Checked by process 0 only: the others may already see its first files in a shared folder.
+  if jax.process_index() == 0:
+    check_output_dir(run_dir, RUN_INFO, overwrite, overwrite_does="write into it")
   run_dir.mkdir(parents=True, exist_ok=True)
+  atomic_write_text(run_dir / RUN_INFO, json.dumps(info, indent=1))
   resumed = trainer.restore()
   atomic_write_text(run_dir / "config.gin", gin.operative_config_str())
   atomic_write_text(run_dir / "config_all.gin", gin.config_str())
-  atomic_write_text(run_dir / RUN_INFO, json.dumps(info, indent=1))
   metrics_path = run_dir / "metrics.csv"
   # Rows written after the checkpoint we resumed from belong to the lost future: drop them.
   rows = [r for r in read_metrics(metrics_path) if resumed and int(r["step"]) <= trainer.step]
@@ -503,6 +508,8 @@ def main(argv=None) -> int:
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--scene", required=True, help="scene folder (eval scene format)")
   parser.add_argument("--out", required=True, help="run folder (resumed if it holds checkpoints)")
+  parser.add_argument("--overwrite", action="store_true",
+                      help="write into an existing --out that is not a run folder (files of the same name are replaced)")
   parser.add_argument("--gin_configs", nargs="*", default=[], help="gin config files, in order")
   parser.add_argument("--gin_bindings", nargs="*", default=[], help="extra bindings, e.g. 'TrainConfig.max_steps = 10'")
   parser.add_argument("--image_set", default=None,
@@ -519,7 +526,8 @@ def main(argv=None) -> int:
 
   def run():
     parse_gin(args.gin_configs, args.gin_bindings)
-    print(json.dumps(train(args.scene, args.out, image_set=args.image_set, progress=not args.no_progress)))
+    print(json.dumps(train(args.scene, args.out, image_set=args.image_set, progress=not args.no_progress,
+                           overwrite=args.overwrite)))
 
   return run_cli(run)
 

@@ -364,7 +364,8 @@ def main(argv=None) -> int:
   s.add_argument("--image-size", type=int_at_least(8), default=None)
   s.add_argument("--per-device-batch", type=int_at_least(1), default=1)
   s.add_argument("--remat", action="store_true", help="recompute UNet block activations in the backward pass")
-  s.add_argument("--out", required=True, help="JSON report path")
+  s.add_argument("--out", required=True, help="JSON report path (an earlier report there is replaced)")
+  s.add_argument("--overwrite", action="store_true", help="replace an existing --out that is not a sizing report")
   args = parser.parse_args(argv)
   return run_cli(lambda: _run(args))
 
@@ -381,6 +382,9 @@ def _run(args) -> None:
   else:
     from relight import sizing
     check_output_file(args.out)  # before minutes of compiling
+    if Path(args.out).exists() and not (args.overwrite or sizing.is_report(args.out)):
+      raise InputError(args.out, "exists and is not a sizing report; choose another --out, "
+                                 "or pass --overwrite to replace it")
     report = sizing.size_in_subprocess(config=args.config, devices=args.devices, fsdp=args.fsdp,
                                        frames=args.frames, image_size=args.image_size,
                                        per_device_batch=args.per_device_batch, remat=args.remat)

@@ -26,6 +26,7 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -134,6 +135,15 @@ def size_step(*, config: str = "paper", fsdp: int = 1, frames: int | None = None
                                 - m["alias_size_in_bytes"] + m["temp_size_in_bytes"])
     report["per_device_memory"] = m
   return report
+
+
+def is_report(path) -> bool:
+  """Whether `path` holds a sizing report (size_step's JSON): one the size CLI may replace."""
+  try:
+    report = json.loads(Path(path).read_text())
+  except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+    return False
+  return isinstance(report, dict) and {"config", "unet_params", "unet_config", "mesh"} <= set(report)
 
 
 def summary(report: dict) -> str:

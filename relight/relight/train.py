@@ -20,8 +20,9 @@ and the latent scale. SIGTERM (eval.stop) writes a checkpoint and exits 0; after
 the next start resumes from the latest complete checkpoint and continues
 identically. Restoring re-lays arrays out on the current mesh (8 -> 4 devices).
 
-Run outputs (OUT/): config.gin (resolved gin config), loss.csv, loss.png,
-checkpoints/, run.json.
+Run outputs (OUT/): relight_run.json (written first: the folder is a run of this trainer),
+config.gin (resolved gin config), loss.csv, loss.png, checkpoints/, run.json. An existing OUT
+that is not a run (a folder of other files) is refused before anything is written.
 """
 from __future__ import annotations
 
@@ -41,6 +42,7 @@ import numpy as np
 import optax
 from flax import nnx
 
+from eval.atomic import claim_output_dir
 from eval.stop import StopFlag
 from relight import checkpoint as ckpt_lib
 from relight import conditioning
@@ -51,6 +53,8 @@ from relight import mesh as mesh_lib
 from relight import schedule as schedule_lib
 from relight import unet as unet_lib
 from relight import vae as vae_lib
+
+RUN_MARKERS = ("relight_run.json", "loss.csv")  # written first; loss.csv: runs from before relight_run.json
 
 # ----------------------------------------------------------------------------- config
 
@@ -433,7 +437,7 @@ class _Run:
   init_from: Path | None = None  # the run a new run fine-tunes (train's init_from)
 
 
-@gin.configurable(denylist=["out"])
+@gin.configurable(denylist=["out", "overwrite"])
 def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, batch_size: int = 8,
           image_size: int = 32, seed: int = 0, ema_decay: float = 0.999, clip_norm: float = 1.0,
           kl_weight: float = 1e-6, vae_lpips_weight: float = 0.0, vae_lpips_net: str = "alex",
@@ -445,7 +449,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
           residual_latents: bool = False, max_noise_fraction: float = 0.0,
           pixel_loss_weight: float = 0.0, pixel_residual: bool = False, init_from=None,
           heldout=None, heldout_every: int = 0,
-          heldout_frames: int = 4, heldout_scenes: int = 8, heldout_sampler_steps: int = 1) -> dict:
+          heldout_frames: int = 4, heldout_scenes: int = 8, heldout_sampler_steps: int = 1,
+          overwrite: bool = False) -> dict:
   """Trains (or resumes) a run in `out`; returns {"step", "stage", "loss", ...}.
 
   dataset: a dataset folder (manifest.json), a scene folder, or a list of them.
@@ -456,6 +461,7 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
   vae_lpips_weight: weight of an LPIPS term (eval's, net `vae_lpips_net`) in the
     VAE stage, next to L1 + KL; 0 leaves it out. Images must be >= 16 px (alex) or 32 px (vgg).
   stop_at_step: stop (with a checkpoint) after this global step; for tests/benches.
+  overwrite: write into an existing `out` that is not a run of this trainer (refused otherwise).
   color_transfer_inputs: condition on the input images colour-transferred to the reference
     (relight.data.color_transferred; the CLI does the same for a model trained so, from its
     record), so the network learns the shading rather than the global colour.
@@ -489,7 +495,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
                latent_scale_batches=latent_scale_batches, progress=progress, stop_at_step=stop_at_step,
                decoder_stage=decoder_stage, color_transfer_inputs=color_transfer_inputs,
                residual_latents=residual_latents, max_noise_fraction=max_noise_fraction,
-               pixel_loss_weight=pixel_loss_weight, pixel_residual=pixel_residual, init_from=init_from)
+               pixel_loss_weight=pixel_loss_weight, pixel_residual=pixel_residual, init_from=init_from,
+               overwrite=overwrite)
   state, record, start = _resume(run)
   out, mesh = run.out, run.mesh
   stop = StopFlag()
@@ -529,7 +536,7 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
            checkpoint_every, max_to_keep, async_checkpoints, unet_config, vae_config,
            latent_scale_batches, progress, stop_at_step, decoder_stage, color_transfer_inputs,
            residual_latents, max_noise_fraction=0.0, pixel_loss_weight=0.0, pixel_residual=False,
-           init_from=None) -> _Run:
+           init_from=None, overwrite=False) -> _Run:
   """Checks the arguments and reads the dataset (before anything is written), then makes
   the run folder, mesh, data iterator, models, initial state, step functions and
   checkpointer. Arguments: train's."""
@@ -564,7 +571,10 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
     raise FileNotFoundError(f"train.init_from: {init_from} is not a training run (no checkpoints/ folder)")
   paths = dataset if isinstance(dataset, (list, tuple)) else [dataset]
   scene_paths = [p for d in paths for p in data_lib.dataset_scene_paths(d)]  # before writing anything
-  out.mkdir(parents=True, exist_ok=True)
+  if jax.process_index() == 0:  # new, empty, or a run of this trainer (resumed); never someone else's files
+    claim_output_dir(out, RUN_MARKERS, overwrite, {"command": "relight.train"})
+  else:
+    out.mkdir(parents=True, exist_ok=True)
   mesh = mesh_lib.make_mesh(num_devices, fsdp)
   if batch_size % mesh_lib.batch_parallelism(mesh):
     raise ValueError(f"batch_size {batch_size} must be divisible by the mesh's batch parallelism "
@@ -783,6 +793,8 @@ def main(argv=None):
   parser.add_argument("--gin_configs", nargs="+", default=[], help="gin files (e.g. gin_configs/relight/tiny_cpu.gin)")
   parser.add_argument("--gin_bindings", nargs="*", default=[], help="extra gin bindings")
   parser.add_argument("--out", required=True, help="run folder (resumes if it holds checkpoints)")
+  parser.add_argument("--overwrite", action="store_true",
+                      help="write into an existing --out that is not a run folder (files of the same name are replaced)")
   parser.add_argument("--coordinator", default=None, help="host:port of jax.distributed (multi-host)")
   parser.add_argument("--num_processes", type=int, default=1)
   parser.add_argument("--process_id", type=int, default=0)
@@ -799,7 +811,7 @@ def _main(args) -> int:
   parse_gin(args.gin_configs, args.gin_bindings, bindings_flag="--gin_bindings")
   from eval.errors import InputError
   try:
-    result = train(args.out)
+    result = train(args.out, overwrite=args.overwrite)
   except InputError as err:  # gin appends "In call to configurable ..." lines: keep one line
     raise InputError(err.path, err.problem) from None
   _log(f"done: step {result['step']} stage {result['stage']} loss {result['loss']:.5f}"

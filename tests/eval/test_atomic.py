@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from eval.atomic import atomic_dir, check_output_dir
+from eval.atomic import atomic_dir, check_output_dir, claim_output_dir
 from eval.errors import InputError
 
 MARKER = "tool_complete.json"
@@ -91,3 +91,25 @@ def test_a_folder_that_appears_meanwhile_is_not_replaced(tmp_path):
       out.mkdir()
       (out / "theirs.txt").write_text("written while we worked")
   assert sorted(p.name for p in out.iterdir()) == ["theirs.txt"] and _siblings(out) == []
+
+
+def test_claim_marks_a_resumable_output_first_and_refuses_others(tmp_path):
+  out = tmp_path / "run"
+  claim_output_dir(out, ("run.json", "old_marker.csv"), marker_data={"by": "me"})
+  assert json.loads((out / "run.json").read_text()) == {"by": "me"}
+  (out / "partial.txt").write_text("half done")  # killed: a rerun resumes into it
+  claim_output_dir(out, ("run.json", "old_marker.csv"))
+  assert (out / "partial.txt").read_text() == "half done"
+  legacy = tmp_path / "legacy"  # made before "run.json": the second marker names it
+  legacy.mkdir()
+  (legacy / "old_marker.csv").write_text("step\n")
+  claim_output_dir(legacy, ("run.json", "old_marker.csv"))
+  assert (legacy / "run.json").is_file() and (legacy / "old_marker.csv").read_text() == "step\n"
+  theirs = tmp_path / "theirs"
+  theirs.mkdir()
+  (theirs / "notes.txt").write_text("mine")
+  with pytest.raises(InputError, match="no run.json or old_marker.csv.*--overwrite to write into it"):
+    claim_output_dir(theirs, ("run.json", "old_marker.csv"))
+  assert sorted(p.name for p in theirs.iterdir()) == ["notes.txt"] and _siblings(theirs) == []
+  claim_output_dir(theirs, "run.json", overwrite=True)
+  assert sorted(p.name for p in theirs.iterdir()) == ["notes.txt", "run.json"]  # nothing removed

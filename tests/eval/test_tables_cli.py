@@ -122,7 +122,7 @@ def test_cli_writes_results_and_tables(toy, capsys):
   rc = run_cli("--scene", root / "scene", "--pred", f"good={root / 'good'}",
                "--pred", f"bad={root / 'bad'}", "--out", out, "--protocol", "full")
   assert rc == 0
-  assert sorted(os.listdir(out)) == ["config.gin", "grid.png", "results.json", "table.csv",
+  assert sorted(os.listdir(out)) == ["config.gin", "eval_info.json", "grid.png", "results.json", "table.csv",
                                      "table.md", "table.tex"]
   grid = imageio.read_image(out / "grid.png")
   assert grid.shape[0] > 100 and grid.shape[1] > grid.shape[0]  # 3 rows x 5 panels
@@ -144,6 +144,26 @@ def test_cli_writes_results_and_tables(toy, capsys):
   combined = root / "combined"
   assert run_cli("--combine", out / "results.json", out / "results.json", "--out", combined) == 0
   assert "| **mean** | good |" in (combined / "table.md").read_text()
+  assert json.loads((combined / "eval_info.json").read_text())["inputs"] == [str(out / "results.json")] * 2
+
+
+def test_cli_reruns_into_its_own_output_and_writes_into_others_only_when_told(toy, tmp_path, capsys):
+  root, _ = toy
+  args = ["--scene", root / "scene", "--pred", f"good={root / 'good'}", "--no-grid"]
+  out = tmp_path / "out"
+  assert run_cli(*args, "--out", out) == 0 and run_cli(*args, "--out", out) == 0  # a rerun: its own folder
+  legacy = tmp_path / "legacy"  # an output from before eval_info.json: results.json marks it
+  assert run_cli(*args, "--out", legacy) == 0
+  (legacy / "eval_info.json").unlink()
+  assert run_cli(*args, "--out", legacy) == 0
+  theirs = tmp_path / "theirs"
+  theirs.mkdir()
+  (theirs / "table.md").write_text("their table")
+  assert run_cli(*args, "--out", theirs) == 2
+  assert f"{theirs}: output folder exists and is not an output of this command" in capsys.readouterr().err
+  assert os.listdir(theirs) == ["table.md"] and (theirs / "table.md").read_text() == "their table"
+  assert run_cli(*args, "--out", theirs, "--overwrite") == 0  # told: writes into it
+  assert (theirs / "results.json").is_file() and "| good |" in (theirs / "table.md").read_text()
 
 
 def test_cli_illuminerf_protocol_is_recorded(toy):
