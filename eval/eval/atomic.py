@@ -91,6 +91,11 @@ def check_output_dir(path, marker, overwrite: bool = False, *, overwrite_does: s
     raise InputError(path, "output path exists and is not a folder; choose another --out")
   if overwrite or any(os.path.lexists(path / m) for m in markers) or not any(path.iterdir()):
     return
+  # A marker being written by another process of the same command (a dataset shard on
+  # another host): atomic_path's temporary name for it.
+  writing = [(f".{Path(m).stem}.", f".tmp{Path(m).suffix}") for m in markers]
+  if any(p.name.startswith(a) and p.name.endswith(b) for p in path.iterdir() for a, b in writing):
+    return
   raise InputError(path, f"output folder exists and is not an output of this command "
                          f"(no {' or '.join(markers)}); choose another --out, or pass --overwrite to "
                          f"{overwrite_does}")

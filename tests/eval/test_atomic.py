@@ -113,3 +113,32 @@ def test_claim_marks_a_resumable_output_first_and_refuses_others(tmp_path):
   assert sorted(p.name for p in theirs.iterdir()) == ["notes.txt"] and _siblings(theirs) == []
   claim_output_dir(theirs, "run.json", overwrite=True)
   assert sorted(p.name for p in theirs.iterdir()) == ["notes.txt", "run.json"]  # nothing removed
+
+
+def test_a_marker_being_written_by_another_process_counts(tmp_path):
+  """Dataset shards on several hosts start into one new folder: the first one's marker,
+  still under atomic_path's temporary name, marks the folder as the command's own."""
+  import threading  # noqa: PLC0415
+  from eval.atomic import atomic_path  # noqa: PLC0415
+  out = tmp_path / "dataset"
+  out.mkdir()
+  inside, release = threading.Event(), threading.Event()
+
+  def first_shard():
+    with atomic_path(out / "dataset_config.json") as tmp:
+      tmp.write_text("{}")
+      inside.set()
+      release.wait(10)
+
+  thread = threading.Thread(target=first_shard)
+  thread.start()
+  try:
+    assert inside.wait(10) and [p.name for p in out.iterdir()] != []
+    assert not (out / "dataset_config.json").exists()
+    check_output_dir(out, "dataset_config.json")  # the second shard: no refusal
+    with pytest.raises(InputError, match="no results.json"):
+      check_output_dir(out, "results.json")  # another command's marker does not count
+  finally:
+    release.set()
+    thread.join()
+  assert (out / "dataset_config.json").is_file()

@@ -58,3 +58,16 @@ def test_paper_sizing_reads_the_paper_gin():
   assert facts["state_bytes_total"] == 16 * facts["unet_params"]
   _, _, remat, _ = sizing.unet_train_step(config="paper", frames=8, remat=True)
   assert remat["unet_config"]["remat"] is True and remat["frames"] == 8
+
+
+def test_the_size_cli_replaces_only_a_sizing_report(tmp_path):
+  """`relight.cli size --out F` may replace F when it is a report (sizing.is_report), not other JSON."""
+  import json  # noqa: PLC0415
+  report = tmp_path / "sizing.json"
+  report.write_text(json.dumps(sizing.size_step(config="tiny", frames=2, image_size=32, compile=False)))
+  notes = tmp_path / "notes.json"
+  notes.write_text(json.dumps({"config": "mine", "todo": "size the pod"}))
+  broken = tmp_path / "broken.json"
+  broken.write_text(report.read_text()[:50])
+  assert sizing.is_report(report)
+  assert not any(sizing.is_report(p) for p in (notes, broken, tmp_path / "absent.json", tmp_path))
