@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 
 from relight import conditioning
+from relight import raymap as raymap_lib
 from relight import vae as vae_lib
 
 BATCH_KEYS = ("target_latents", "cond_latents", "raymaps", "reference_map")
@@ -64,7 +65,7 @@ def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, reference_weight=0.
               schedule.noise_level(t, n), drop_reference=drop, compute_dtype=compute_dtype)
   target = schedule.target(x0, eps, alpha, sigma)
   per_view = jnp.mean(jnp.square(pred - target), axis=(2, 3, 4))  # [B, N]
-  is_ref = batch["reference_map"].reshape(b, n, -1).mean(-1) > 0.5
+  is_ref = raymap_lib.reference_views(batch["reference_map"])
   weights = jnp.where(is_ref, reference_weight, 1.0)
   loss = jnp.sum(per_view * weights) / jnp.maximum(jnp.sum(weights), 1e-8)
   mean_over = lambda m: jnp.sum(per_view * m) / jnp.maximum(jnp.sum(m), 1.0)

@@ -51,6 +51,13 @@ def reference_map(num_views, latent_hw, ref_index=0):
   return jnp.broadcast_to(onehot[:, None, None, None], (num_views, *latent_hw, 1))
 
 
+def reference_views(ref_map):
+  """Which views are the reference, [B, N] bool, from a reference map [B, N, h, w, 1]
+  (reference_map's inverse; the one reading of the map, for the UNet and the loss)."""
+  b, n = ref_map.shape[:2]
+  return ref_map.reshape(b, n, -1).mean(-1) > 0.5
+
+
 def pose_tokens(raymap, grid=4):
   """Camera-pose tokens: the raymap average-pooled to a grid x grid layout.
 

@@ -314,7 +314,7 @@ class MultiviewUNet(nnx.Module):
     kv_order = None
     if drop_reference is not None:
       # Reference view last in each scene's key order; cut it off where dropped.
-      is_ref = ref_map.reshape(b, n, -1).mean(-1) > 0.5  # [B, N]
+      is_ref = raymap_lib.reference_views(ref_map)  # [B, N]
       kv_order = jnp.argsort(is_ref.astype(jnp.int32), axis=1, stable=True)
       drop = jnp.asarray(drop_reference, bool).reshape(b) & is_ref.any(axis=1)
     temb = timestep_embedding(t, cfg.channels[0])

@@ -154,3 +154,10 @@ def test_reference_map_and_pose_tokens():
   np.testing.assert_allclose(tokens[1, 4 + 3], grid[1, 2:4, 6:8].mean(axis=(0, 1)))
   with pytest.raises(ValueError, match="divisible"):
     raymap.pose_tokens(jnp.asarray(grid[:, :6]), grid=4)
+
+
+def test_reference_views_inverts_the_reference_map():
+  # A batch of scenes, each with its reference elsewhere: the views read back are the indices given.
+  refs = [0, 2, 1, 3]
+  maps = jnp.stack([raymap.reference_map(4, (2, 3), ref_index=k) for k in refs])
+  np.testing.assert_array_equal(np.asarray(raymap.reference_views(maps)), np.eye(4, dtype=bool)[refs])
