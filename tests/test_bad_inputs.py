@@ -195,6 +195,7 @@ D, E, I, R, N, C, L = "datagen", "eval", "importers", "relight", "nerfcast.train
 T = "relight.train"
 BN, BQ = "bench/bench_nerfcast.py", "bench/bench_relight_quality.py"
 TINY_TRAIN = str(REPO / "gin_configs/relight/tiny_cpu.gin")
+BATCH_8 = "train.batch_size = 8"  # the in-process tests see 8 devices (conftest)
 GOOD_DG = ["--gin_param", "SceneConfig.num_train = 1", "--gin_param", "SceneConfig.num_test = 0",
            "--gin_param", "SceneConfig.resolution = 8", "--gin_param", "SceneConfig.spp = 1"]
 RELIGHT = ["relight", "--checkpoint", str(SHIPPED_EXPORT), "--scene", S, "--no-progress"]
@@ -210,10 +211,23 @@ CASES = [
                             "{missing}"], "missing", ["--gin_bindings", "datset"]),
     ("rt-dataset-missing", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{missing}'",
                                "--out", "{missing}"], "missing", ["{missing}", "neither a dataset"]),
-    ("rt-out-user", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{scene}'", "--out",
-                        "{user}"], "user", ["{user}", "--overwrite"]),
-    ("rt-out-file", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{scene}'", "--out",
-                        "{file}"], "file", ["{file}", "not a folder"]),
+    ("rt-out-user", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{scene}'", BATCH_8,
+                        "--out", "{user}"], "user", ["{user}", "--overwrite"]),
+    ("rt-out-file", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{scene}'", BATCH_8,
+                        "--out", "{file}"], "file", ["{file}", "not a folder"]),
+    ("rt-batch-vs-devices", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{scene}'",
+                                "train.batch_size = 3", "--out", "{missing}"], "missing",
+     ["train.batch_size", "divisible"]),
+    ("rt-noise-fraction", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{scene}'",
+                              "train.max_noise_fraction = 2.0", "--out", "{missing}"], "missing",
+     ["train.max_noise_fraction"]),
+    ("rt-init-from-missing", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{scene}'",
+                                 "train.vae_stage = None", "train.init_from = '{user}'", "--out", "{missing}"],
+     "missing", ["{user}", "not a training run"]),
+    ("rt-dataset-one-view", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{oneview}'",
+                                "--out", "{missing}"], "missing", ["{oneview}/scene.json", "at least 2"]),
+    ("rt-dataset-width-text", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{strwidth}'",
+                                  "--out", "{missing}"], "missing", ["{strwidth}/scene.json", "width"]),
     ("rt-dataset-not-scenes", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{user}'",
                                   "--out", "{missing}"], "missing", ["{user}"]),
     # datagen: numbers, names, outputs
@@ -304,6 +318,8 @@ CASES = [
      ["{preds_nan}/test_001.exr", "NaN"]),
     ("ev-pred-missing-frame", E, ["--scene", S, "--pred", "m={empty}", "--out", "{missing}"], "missing",
      ["{empty}/test_000.png", "missing"]),
+    ("ev-scene-width-text", E, ["--scene", "{strwidth}", "--pred", "m={preds_small}", "--out", "{missing}"],
+     "missing", ["{strwidth}/scene.json", "width"]),
     ("ev-no-test-frames", E, ["--scene", "{notest}", "--pred", "m={preds_small}", "--out", "{missing}"],
      "missing", ["{notest}"]),
     ("ev-gin-missing", E, ["--scene", S, "--pred", "m={preds_small}", "--out", "{missing}", "--gin_file",

@@ -57,6 +57,18 @@ def dataset_scene_paths(root) -> list[Path]:
   raise InputError(root, f"neither a dataset ({MANIFEST}) nor a scene folder (scene.json)")
 
 
+def check_scenes(scene_paths) -> None:
+  """Reads every scene's scene.json (not its images) before a run writes anything: a malformed
+  one, or one with fewer than 2 training views (no view to relight beside the reference),
+  raises InputError naming it."""
+  for path in scene_paths:
+    scene = load_scene(path, check_files=False)
+    views = len(scene.frames_in("train"))
+    if views < 2:
+      raise InputError(Path(path) / "scene.json", f"has {views} training view(s); relighting needs at least 2 "
+                                                  "(the reference and a view to relight)")
+
+
 def box_downsample(images: np.ndarray, size: int) -> np.ndarray:
   """[N, H, W, C] -> [N, size, size, C] by averaging factor x factor blocks."""
   n, h, w, c = images.shape

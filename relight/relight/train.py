@@ -43,6 +43,7 @@ import optax
 from flax import nnx
 
 from eval.atomic import claim_output_dir
+from eval.errors import InputError
 from eval.stop import StopFlag
 from relight import checkpoint as ckpt_lib
 from relight import conditioning
@@ -552,33 +553,34 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
   if vae_lpips_weight and vae_stage.steps:
     min_side = {"alex": 16, "vgg": 32}.get(vae_lpips_net)
     if min_side is None:
-      raise ValueError(f"train.vae_lpips_net must be 'alex' or 'vgg', got {vae_lpips_net!r}")
+      raise InputError("train.vae_lpips_net", f"must be 'alex' or 'vgg', got {vae_lpips_net!r}")
     if image_size < min_side:
-      raise ValueError(f"train.vae_lpips_weight needs image_size >= {min_side} for LPIPS-{vae_lpips_net}, "
-                       f"got {image_size}")
+      raise InputError("train.vae_lpips_weight", f"needs train.image_size >= {min_side} for "
+                                                 f"LPIPS-{vae_lpips_net}, got {image_size}")
     from eval import lpips as lpips_lib
     lpips_params = jax.tree.map(jnp.asarray, lpips_lib.load_params(vae_lpips_net))
 
   if not 0.0 <= max_noise_fraction <= 1.0:
-    raise ValueError(f"train.max_noise_fraction must be in [0, 1], got {max_noise_fraction}")
+    raise InputError("train.max_noise_fraction", f"must be in [0, 1], got {max_noise_fraction}")
   if pixel_loss_weight < 0:
-    raise ValueError(f"train.pixel_loss_weight must be >= 0, got {pixel_loss_weight}")
+    raise InputError("train.pixel_loss_weight", f"must be >= 0, got {pixel_loss_weight}")
   if pixel_residual and not residual_latents:
-    raise ValueError("train.pixel_residual needs train.residual_latents = True")
+    raise InputError("train.pixel_residual", "needs train.residual_latents = True")
   if init_from is not None and vae_stage.steps:
-    raise ValueError("train.init_from fine-tunes a trained run: give it no VAE stage (vae_stage steps 0)")
+    raise InputError("train.init_from", "fine-tunes a trained run: give it no VAE stage (vae_stage steps 0)")
   if init_from is not None and not (Path(init_from) / "checkpoints").is_dir():
-    raise FileNotFoundError(f"train.init_from: {init_from} is not a training run (no checkpoints/ folder)")
+    raise InputError(init_from, "train.init_from is not a training run (no checkpoints/ folder)")
   paths = dataset if isinstance(dataset, (list, tuple)) else [dataset]
   scene_paths = [p for d in paths for p in data_lib.dataset_scene_paths(d)]  # before writing anything
+  data_lib.check_scenes(scene_paths)
+  mesh = mesh_lib.make_mesh(num_devices, fsdp)
+  if batch_size % mesh_lib.batch_parallelism(mesh):
+    raise InputError("train.batch_size", f"{batch_size} must be divisible by the mesh's batch parallelism "
+                                         f"{mesh_lib.batch_parallelism(mesh)} ({dict(mesh.shape)})")
   if jax.process_index() == 0:  # new, empty, or a run of this trainer (resumed); never someone else's files
     claim_output_dir(out, RUN_MARKERS, overwrite, {"command": "relight.train"})
   else:
     out.mkdir(parents=True, exist_ok=True)
-  mesh = mesh_lib.make_mesh(num_devices, fsdp)
-  if batch_size % mesh_lib.batch_parallelism(mesh):
-    raise ValueError(f"batch_size {batch_size} must be divisible by the mesh's batch parallelism "
-                     f"{mesh_lib.batch_parallelism(mesh)} ({dict(mesh.shape)})")
   if jax.process_index() == 0:
     (out / "config.gin").write_text(gin.config_str())
 
