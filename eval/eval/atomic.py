@@ -102,13 +102,15 @@ def check_output_dir(path, marker, overwrite: bool = False, *, overwrite_does: s
 
 
 def claim_output_dir(path, marker, overwrite: bool = False, marker_data: dict | None = None, *,
-                     overwrite_does: str = "write into it") -> Path:
+                     overwrite_does: str = "write into it", checked: bool = False) -> Path:
   """For outputs written into place over time (a run, a dataset, a pipeline): refuses
   `path` as check_output_dir does, then makes it and writes `marker` (the first of
-  several) into it at once, so that a rerun recognises the folder as its own (resumes)."""
+  several) into it at once, so that a rerun recognises the folder as its own (resumes).
+  checked: the caller ran check_output_dir already (several processes: all check, then one claims)."""
   path = Path(path)
   markers = (marker,) if isinstance(marker, str) else tuple(marker)
-  check_output_dir(path, markers, overwrite, overwrite_does=overwrite_does)
+  if not checked:
+    check_output_dir(path, markers, overwrite, overwrite_does=overwrite_does)
   path.mkdir(parents=True, exist_ok=True)
   if not os.path.lexists(path / markers[0]):
     atomic_write_text(path / markers[0], json.dumps(marker_data or {}, indent=1, sort_keys=True))

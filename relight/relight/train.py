@@ -42,7 +42,7 @@ import numpy as np
 import optax
 from flax import nnx
 
-from eval.atomic import claim_output_dir
+from eval.atomic import check_output_dir, claim_output_dir
 from eval.errors import InputError
 from eval.stop import StopFlag
 from relight import checkpoint as ckpt_lib
@@ -577,8 +577,14 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
   if batch_size % mesh_lib.batch_parallelism(mesh):
     raise InputError("train.batch_size", f"{batch_size} must be divisible by the mesh's batch parallelism "
                                          f"{mesh_lib.batch_parallelism(mesh)} ({dict(mesh.shape)})")
-  if jax.process_index() == 0:  # new, empty, or a run of this trainer (resumed); never someone else's files
-    claim_output_dir(out, RUN_MARKERS, overwrite, {"command": "relight.train"})
+  # New, empty, or a run of this trainer (resumed); never someone else's files. Every process
+  # checks before any writes (they all see the same folder then), process 0 marks it after.
+  check_output_dir(out, RUN_MARKERS, overwrite, overwrite_does="write into it")
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils  # noqa: PLC0415
+    multihost_utils.sync_global_devices("relight.train: run folder checked")
+  if jax.process_index() == 0:
+    claim_output_dir(out, RUN_MARKERS, marker_data={"command": "relight.train"}, checked=True)
   else:
     out.mkdir(parents=True, exist_ok=True)
   if jax.process_index() == 0:
