@@ -45,6 +45,7 @@ MARKER = "bench_nerfcast.json"  # marks --out as this bench's folder (eval.atomi
 EXTRA_GIN_FILES: list[str] = []  # --quick adds the tiny test model
 
 
+
 def _parse_variant(variant: str, extra_bindings=()):
   from nerfcast import train as train_lib
   train_lib.parse_gin([str(ROOT / "gin_configs/nerfcast/cpu_small.gin"), *EXTRA_GIN_FILES,
