@@ -1,6 +1,7 @@
 """Checkpoints of a real run (the real UNet and VAE, tiny): kill -9 then resume
 continues identically; SIGTERM writes a checkpoint (with the data-iterator state)
-and exits, and the run resumes in a process with fewer devices."""
+and exits, and the run resumes in a process with fewer devices (its own resume path,
+re-laid out on the smaller mesh) and trains as the uninterrupted run did."""
 import json
 import os
 import re
@@ -52,10 +53,17 @@ def wait_for_rows(proc, out, rows, timeout=240):
   raise AssertionError("run made no progress")
 
 
-def test_resume_after_kill9_continues_identically(dataset, tmp_path):
-  reference = tmp_path / "uninterrupted"
+@pytest.fixture(scope="module")
+def uninterrupted(dataset, tmp_path_factory):
+  """(folder, result) of LONG run in this process without interruption, on 2 devices."""
+  reference = tmp_path_factory.mktemp("uninterrupted")
   ref = train.train(reference, dataset=dataset, **dict(relight_tiny.TINY_RUN, **LONG))
   assert ref["step"] == TOTAL
+  return reference, ref
+
+
+def test_resume_after_kill9_continues_identically(dataset, uninterrupted, tmp_path):
+  reference, ref = uninterrupted
 
   out = tmp_path / "killed"
   proc = launch(out, dataset, delay="0.15")
@@ -80,10 +88,10 @@ def test_resume_after_kill9_continues_identically(dataset, tmp_path):
     np.testing.assert_allclose(a, np.asarray(b), rtol=1e-6, atol=1e-7)
 
 
-def test_sigterm_writes_a_checkpoint_exits_and_resumes_on_another_device_count(dataset, tmp_path):
+def test_sigterm_writes_a_checkpoint_exits_and_resumes_on_another_device_count(dataset, uninterrupted, tmp_path):
   """SIGTERM on 2 devices: a checkpoint with the data-iterator state, exit 0. The same folder
   resumed by the train CLI in a process with 1 device (its own resume path, re-laid out on
-  the smaller mesh) trains to the last step, finite."""
+  the smaller mesh) trains to the last step as the uninterrupted 2-device run did."""
   out = tmp_path / "term"
   all_devices = dict(LONG, num_devices=None)  # the mesh is every device the process has
   proc = launch(out, dataset, delay="0.15", devices=2, run=all_devices)
@@ -112,3 +120,7 @@ def test_sigterm_writes_a_checkpoint_exits_and_resumes_on_another_device_count(d
   assert [s for s, _ in relight_tiny.read_losses(out)] == list(range(1, TOTAL + 1))
   leaves = [np.asarray(x) for x in jax.tree.leaves(state)]
   assert all(np.all(np.isfinite(x)) for x in leaves if np.issubdtype(x.dtype, np.inexact))
+  reference, ref = uninterrupted  # same losses and training; sums ordered by another mesh
+  np.testing.assert_allclose(relight_tiny.read_losses(out), relight_tiny.read_losses(reference), rtol=2e-5)
+  got, _ = relight_tiny.final_params(out, like=ref["state"])
+  relight_tiny.assert_trained_alike(got, jax.device_get(ref["state"]), lr=3e-3, steps=TOTAL)

@@ -1,5 +1,5 @@
-"""The trainer on the real UNet and VAE at a tiny size: sharded (data x fsdp) equals unsharded,
-restore on another mesh, stage transitions continue params and optimizer state,
+"""The trainer on the real UNet and VAE at a tiny size: sharded (data x fsdp) equals unsharded
+(restore on a smaller mesh: test_checkpoint's SIGTERM test), stage transitions continue params and optimizer state,
 the denoiser step trains classifier-free guidance, bf16 option."""
 import jax
 import jax.numpy as jnp
@@ -68,19 +68,6 @@ def test_eight_devices_with_fsdp_match_one(dataset, one_device_run, tmp_path):
   p0 = train.split_params(train.build_models(RUN["unet_config"], RUN["vae_config"], RUN["seed"])[0])[1]
   assert max(np.abs(np.asarray(a) - np.asarray(b)).max()
              for a, b in zip(jax.tree.leaves(p0), jax.tree.leaves(r1["state"]["unet"]["params"]))) > 1e-4
-
-
-def test_restore_onto_a_smaller_mesh(dataset, one_device_run, tmp_path):
-  # 8 devices up to step 5 (mid stage 1), then resume on 4 devices to the end.
-  _, r1 = one_device_run
-  out = tmp_path / "remesh"
-  first = train.train(out, dataset=dataset, num_devices=8, stop_at_step=5, **RUN)
-  assert first["step"] == 5
-  second = train.train(out, dataset=dataset, num_devices=4, **RUN)
-  assert second["step"] == TOTAL
-  leaf = second["state"]["unet"]["ema"]["conv_out"]["kernel"]
-  assert len(leaf.sharding.device_set) == 4
-  trained_alike(second["state"], r1["state"])
 
 
 def numpy_adam(params, grads, mu, nu, count, lr, clip, b1=0.9, b2=0.999, eps=1e-8):

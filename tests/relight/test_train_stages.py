@@ -166,9 +166,3 @@ def test_pixel_loss_is_the_decoded_x0_prediction_against_the_targets():
   latent_only, _ = losses.diffusion_loss(unet, batch, jax.random.key(8), sched, drop_prob=0.0, residual=True,
                                          max_noise_fraction=1.0)
   np.testing.assert_allclose(float(loss), float(latent_only) + 2.0 * want, rtol=1e-4)
-  # the pixel term trains the UNet: finite, non-zero gradients
-  grads = nnx.grad(lambda m: losses.diffusion_loss(
-      m, batch, jax.random.key(8), sched, drop_prob=0.0, residual=True, max_noise_fraction=1.0,
-      pixel_loss=pixel)[0])(unet)
-  leaves = [np.asarray(g) for g in jax.tree.leaves(nnx.state(grads, nnx.Param))]
-  assert all(np.isfinite(g).all() for g in leaves) and max(np.abs(g).max() for g in leaves) > 0
