@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from eval import imageio
 from eval.atomic import atomic_path, atomic_write_text
-from nerfcast import sharding
+from eval import sharding
 
 log = logging.getLogger(__name__)
 

@@ -5,7 +5,7 @@
       [--image_set relit_gt]
 
 The ray batch is sharded over the mesh's 'data' axis and the model and
-optimizer state are replicated (nerfcast.sharding); one jitted step takes the
+optimizer state are replicated (eval.sharding); one jitted step takes the
 state with in/out NamedShardings and donates it. The step's rng is
 fold_in(seed, step) and the data order a pure function of (seed, step)
 (nerfcast.data), so a run is reproducible and a resumed run identical to an
@@ -50,7 +50,7 @@ from eval import metrics as eval_metrics
 from eval.errors import InputError
 from nerfcast import data as data_lib
 from nerfcast import render_cli
-from nerfcast import sharding
+from eval import sharding
 from nerfcast import skips as skips_lib
 
 log = logging.getLogger(__name__)
@@ -237,7 +237,7 @@ class Trainer:
 
   def train_step(self) -> dict:
     """One step on the next batch; returns the step's stats (device arrays)."""
-    batch = sharding.shard_batch(next(self.batches), self.mesh)
+    batch = sharding.global_batch(self.mesh, next(self.batches))
     rng = sharding.replicate(self.step_rng(self.step), self.mesh)
     self.state, stats = self._train_step(self.state, batch, rng)
     self.step += 1

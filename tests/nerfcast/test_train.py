@@ -51,7 +51,7 @@ def test_one_device_and_eight_device_mesh_agree(toy):
     assert trainer.mesh.devices.size == n
     losses = [float(trainer.train_step()["loss"]) for _ in range(4)]
     # The batch really is split: each device holds batch_size / n rays.
-    batch = train_lib.sharding.shard_batch(trainer.batches.batch(0), trainer.mesh)
+    batch = train_lib.sharding.global_batch(trainer.mesh, trainer.batches.batch(0))
     assert {s.data.shape[0] for s in batch["rgb"].addressable_shards} == {128 // n}
     results[n] = (losses, _params(trainer))
   (l1, p1), (l8, p8) = results[1], results[8]
