@@ -22,7 +22,9 @@ Backends (`implementation=None` picks by `jax.default_backend()`):
   bf16/fp16 with head dim a multiple of 8 and <= 128.
 * "splash": the Pallas TPU splash-attention kernel; padding of the key
   sequence is expressed with segment ids. Can only run on a TPU (or in the
-  Pallas interpreter); here it is only traced.
+  Pallas interpreter); here it is traced, and compiled for abstract TPU
+  topologies by relight.sizing. Shapes it cannot take (Lq != Lk, or not a
+  multiple of 128: cross-attention, small levels) use blockwise instead.
 * "xla": the plain dense reference (`jax.nn.dot_product_attention`), O(L^2).
 """
 import functools
@@ -66,6 +68,11 @@ def attention(q, k, v, *, kv_lengths=None, mask=None, implementation=None,
   if mask is not None and impl in ("cudnn", "splash"):
     _log.info("attention: dense mask given, %s cannot take it; using blockwise", impl)
     impl = "blockwise"
+  if impl == "splash" and not splash_fits(q.shape[1], k.shape[1]):
+    # The UNet's cross-attention (a view's tokens to its few pose tokens) and small
+    # levels: the kernel needs Lq == Lk, a multiple of 128.
+    _log.info("attention: Lq=%d, Lk=%d do not fit splash; using blockwise", q.shape[1], k.shape[1])
+    impl = "blockwise"
   if impl == "blockwise":
     return blockwise_attention(q, k, v, kv_lengths=kv_lengths, mask=mask,
                                block_q=block_q, block_k=block_k)
@@ -102,6 +109,11 @@ def _cudnn_attention(q, k, v, kv_lengths):
   return jnp.where((lengths > 0)[:, None, None, None], out, 0).astype(q.dtype)
 
 
+def splash_fits(lq: int, lk: int) -> bool:
+  """Whether the splash kernel takes these sequence lengths."""
+  return lq == lk and lq % 128 == 0
+
+
 def splash_attention(q, k, v, *, kv_lengths=None, block=512, interpret=False):
   """Pallas TPU splash attention; key padding via segment ids.
 
@@ -112,7 +124,7 @@ def splash_attention(q, k, v, *, kv_lengths=None, block=512, interpret=False):
   from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_mask as sm
   b, lq, h, d = q.shape
   lk = k.shape[1]
-  if lq != lk or lq % 128:
+  if not splash_fits(lq, lk):
     raise ValueError(f"splash_attention: needs Lq == Lk, multiple of 128; got {lq}, {lk}")
   blk = math.gcd(block, lq)
   sizes = sk.BlockSizes(block_q=blk, block_kv=blk, block_kv_compute=blk,

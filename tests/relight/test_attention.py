@@ -123,3 +123,16 @@ def test_splash_path_traces_and_matches_in_interpreter():
   np.testing.assert_allclose(np.asarray(out), naive_attention(q, k, v, [77]), atol=1e-4)
   with pytest.raises(ValueError, match="multiple of 128"):
     attn.splash_attention(q[:, :100], k[:, :100], v[:, :100])
+
+
+def test_splash_request_falls_back_where_the_kernel_cannot_take_the_shapes():
+  """The UNet asks every attention for the TPU's kernel: its cross-attention (a view's
+  tokens to 16 pose tokens) and small levels must take the blockwise path, not raise."""
+  rng = np.random.default_rng(3)
+  q = jnp.asarray(rng.normal(size=(1, 40, 2, 8)), jnp.float32)
+  k, v = (jnp.asarray(rng.normal(size=(1, 16, 2, 8)), jnp.float32) for _ in range(2))
+  assert not attn.splash_fits(40, 16) and not attn.splash_fits(100, 100) and attn.splash_fits(256, 256)
+  jaxpr = str(jax.make_jaxpr(lambda q, k, v: attn.attention(q, k, v, implementation="splash"))(q, k, v))
+  assert "pallas_call" not in jaxpr
+  np.testing.assert_allclose(np.asarray(attn.attention(q, k, v, implementation="splash")),
+                             naive_attention(q, k, v, None), atol=2e-5)
