@@ -12,7 +12,10 @@ for cand in "${PYTHON:-}" python3.11 python3; do
 done
 [ -n "$py" ] || { echo "setup: no python3.11 found" >&2; exit 1; }
 [ -x .venv/bin/python ] || "$py" -m venv .venv
-want=$(cat requirements/*.txt pyproject.toml ./*/pyproject.toml scripts/setup.sh | sha256sum | cut -d' ' -f1)
+# libtpu (requirements/tpu.txt, ~100 MB) is optional: CI installs it, so that the TPU-compiler
+# tests run there (tests/relight/tpu_compiler.py fails them under CI without it).
+tpu=$([ -n "${CI:-}" ] || [ "${MVRELIGHT_TPU:-0}" = 1 ] && echo 1 || echo 0)
+want=$( (cat requirements/*.txt pyproject.toml ./*/pyproject.toml scripts/setup.sh; echo "tpu=$tpu") | sha256sum | cut -d' ' -f1)
 stamp=.venv/.setup-stamp
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   echo "setup: installing pinned packages into .venv (first run takes a few minutes)"
@@ -20,6 +23,7 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   pipq() { .venv/bin/python -m pip install -q "$@" 2>&1 | grep -v '^WARNING: Location' || true; }
   pipq -c requirements/constraints.txt -r requirements/base.txt -r requirements/datagen.txt
   pipq --no-deps -r requirements/lpips.txt
+  if [ "$tpu" = 1 ]; then pipq -c requirements/constraints.txt -r requirements/tpu.txt; fi
   # "compat" editables put each member's folder on sys.path (a .pth entry). The default
   # finder-based ones lose to the repo root's same-named member folders whenever the
   # current directory is the root (`python -m launch.demo`): `import datagen` then

@@ -133,17 +133,38 @@ def splash_attention(q, k, v, *, kv_lengths=None, block=512, interpret=False):
   mask = sm.MultiHeadMask([sm.FullMask((lq, lk)) for _ in range(h)])
   kernel = sk.make_splash_mha_single_device(mask, block_sizes=sizes, interpret=interpret)
   scale = 1.0 / math.sqrt(d)
-  qh, kh, vh = (jnp.swapaxes(x, 1, 2) for x in (q * scale, k, v))  # [B, H, L, D]
-  if kv_lengths is None:
-    out = jax.vmap(kernel)(qh, kh, vh)
-  else:
+  lengths = jnp.full((b,), lk, jnp.int32) if kv_lengths is None else kv_lengths.astype(jnp.int32)
+
+  def per_shard(q, k, v, lengths):
+    qh, kh, vh = (jnp.swapaxes(x, 1, 2) for x in (q * scale, k, v))  # [B, H, L, D]
     # Query segment 1 attends only keys of segment 1 (the valid prefix).
-    kv_seg = (jnp.arange(lk)[None] < kv_lengths[:, None]).astype(jnp.int32)
-    q_seg = jnp.ones((b, lq), jnp.int32)
+    kv_seg = (jnp.arange(lk)[None] < lengths[:, None]).astype(jnp.int32)
+    q_seg = jnp.ones(kv_seg.shape[:1] + (lq,), jnp.int32)
     out = jax.vmap(lambda a, bb, c, qs, ks: kernel(a, bb, c, segment_ids=sk.SegmentIds(qs, ks)))(
         qh, kh, vh, q_seg, kv_seg)
-    out = jnp.where((kv_lengths > 0)[:, None, None, None], out, 0)
-  return jnp.swapaxes(out, 1, 2).astype(q.dtype)
+    out = jnp.where((lengths > 0)[:, None, None, None], out, 0)
+    return jnp.swapaxes(out, 1, 2).astype(q.dtype)
+
+  return _over_batch_shards(per_shard, b)(q, k, v, lengths)
+
+
+def _over_batch_shards(fn, batch: int):
+  """fn on each device's slice of the batch axis, when traced under a mesh (jax.set_mesh).
+
+  A Mosaic kernel cannot be partitioned by XLA: on a mesh it must be called per
+  shard. The batch (scenes) is split over the mesh's batch axes (eval.sharding);
+  without a context mesh (one device, tests, interpret mode) fn runs as is.
+  """
+  from eval import sharding as sharding_lib
+  mesh = jax.sharding.get_abstract_mesh()
+  axes = tuple(a for a in sharding_lib.BATCH_AXES if a in (mesh.axis_names or ()))
+  if not axes or math.prod(mesh.shape[a] for a in axes) == 1:
+    return fn
+  ways = math.prod(mesh.shape[a] for a in axes)
+  if batch % ways:
+    raise ValueError(f"splash_attention: batch {batch} is not divisible by the mesh's {ways} batch shards")
+  spec = jax.sharding.PartitionSpec(axes)
+  return jax.shard_map(fn, mesh=mesh, in_specs=(spec, spec, spec, spec), out_specs=spec, check_vma=False)
 
 
 # ----------------------------------------------------------------------------

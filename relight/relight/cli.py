@@ -13,8 +13,10 @@
   python -m relight.cli export --run RUN --out CKPT
     Writes an inference checkpoint (EMA weights of both models + record) from a
     training run: what the README demo ships (a few MB).
-  python -m relight.cli size [--config paper|tiny] [--devices 8] [--fsdp 1] --out REPORT.json
-    Paper-size sizing (see relight.sizing).
+  python -m relight.cli size [--config paper|tiny] [--target v5p:4x4x4 | --devices 8] [--fsdp 1]
+      [--frames N] [--remat] --out REPORT.json
+    Paper-size sizing (see relight.sizing): the TPU compiler's figures for a TPU slice, or
+    the CPU compiler's for a simulated CPU mesh.
 
 CKPT is a training run folder (its latest checkpoint) or an export folder.
 """
@@ -265,9 +267,12 @@ def main(argv=None) -> int:
   e = sub.add_parser("export", help="inference checkpoint from a training run")
   e.add_argument("--run", required=True)
   e.add_argument("--out", required=True)
-  s = sub.add_parser("size", help="paper-size sizing report (eval_shape + compile on a simulated mesh)")
+  s = sub.add_parser("size", help="paper-size sizing report (eval_shape + compile for a TPU slice or a CPU mesh)")
   s.add_argument("--config", default="paper", choices=("paper", "tiny"))
-  s.add_argument("--devices", type=int, default=8, help="simulated CPU devices")
+  s.add_argument("--target", default=None,
+                 help="TPU topology (v5p:4x4x4, v5e:8x8) or accelerator type (v5p-128): compile with "
+                      "the TPU compiler for that slice (needs libtpu: requirements/tpu.txt)")
+  s.add_argument("--devices", type=int, default=8, help="simulated CPU devices (without --target)")
   s.add_argument("--fsdp", type=int, default=1)
   s.add_argument("--frames", type=int, default=None)
   s.add_argument("--image-size", type=int, default=None)
@@ -284,7 +289,15 @@ def main(argv=None) -> int:
       print(f"exported {export(args.run, args.out)}")
     else:
       from relight import sizing
+      if args.target:  # a bad name or a missing compiler is said before the subprocess starts
+        try:
+          sizing.parse_target(args.target)
+          sizing.require_libtpu()
+        except (ValueError, RuntimeError) as err:
+          print(f"error: --target: {err}", file=sys.stderr)
+          return 2
       report = sizing.size_in_subprocess(config=args.config, devices=args.devices, fsdp=args.fsdp,
+                                         target=args.target,
                                          frames=args.frames, image_size=args.image_size,
                                          per_device_batch=args.per_device_batch, remat=args.remat)
       atomic_write_text(args.out, json.dumps(report, indent=1))

@@ -1,20 +1,27 @@
-"""Paper-size sizing without the hardware.
+"""Paper-size sizing without the hardware, by the compiler of the target.
 
 Builds the denoiser's train state abstractly (nnx.eval_shape: no parameter is
 allocated), then lowers and compiles the sharded denoiser train step (the
-trainer's own `StepFns.unet_update`: loss, grads, clipped Adam, EMA) for a
-simulated mesh of CPU devices, and reads XLA's analyses of the compiled
-program:
-  cost_analysis()   -> FLOPs of one step (per device; x devices for the step)
+trainer's own `StepFns.unet_update`: loss, grads, clipped Adam, EMA) for a mesh
+of the target's devices, and reads XLA's analyses of the compiled program:
+  cost_analysis()   -> FLOPs of one step (per device; x devices for the step),
+                       and on TPU `optimal_seconds`, the compiler's estimate of
+                       the step time
   memory_analysis() -> per-device bytes: arguments (params, optimizer state,
                        EMA, batch), outputs, temporaries (activations), aliasing
                        (donated state)
-The simulated mesh lives in a subprocess started with JAX_NUM_CPU_DEVICES
-(`size_in_subprocess`), because a process's device count is fixed when jax
-starts. CPU compilation picks CPU kernels (blockwise attention), so memory and
-FLOPs are those of the same math on a TPU/GPU, not of its fused kernels.
+Targets:
+  --target v5p:4x4x4 (any TPU topology name, or an accelerator type such as
+    v5p-128 / v5litepod-64 / v6e-64): the abstract devices of
+    `jax.experimental.topologies.get_topology_desc` (needs libtpu: the `tpu`
+    extra, requirements/tpu.txt), compiled by the TPU compiler, with the kernels
+    a TPU run executes (splash attention). A step that does not fit the chip's
+    HBM fails to compile; the report then says `fits: false` and what was used.
+  no target: a simulated mesh of `--devices` CPU devices in a subprocess
+    (`size_in_subprocess`; a process's CPU device count is fixed when jax
+    starts); CPU kernels and CPU scheduling, so memory is an upper bound only.
 
-  python -m relight.cli size --config paper --devices 8 --out sizing.json
+  python -m relight.cli size --config paper --target v5p:4x4x4 --frames 64 --remat --out sizing.json
 """
 from __future__ import annotations
 
@@ -23,6 +30,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import time
@@ -31,37 +39,134 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from relight import attention as attn_lib
 from relight import mesh as mesh_lib
+from relight import schedule as schedule_lib
 from relight import train as train_lib
+from relight import unet as unet_lib
+from relight import vae as vae_lib
 
 PAPER = {"image_size": 512, "frames": 64, "compute_dtype": "bfloat16"}
 TINY = {"image_size": 32, "frames": 4, "compute_dtype": "float32"}
+
+# TPU generations: (name in topology names, gcloud accelerator-type prefix, TensorCores
+# counted per chip in the accelerator type, chips per host, topology rank).
+TPU_KINDS = {
+    "v4": ("v4", "v4", 2, 4, 3), "v5p": ("v5p", "v5p", 2, 4, 3),
+    "v5e": ("v5e", "v5litepod", 1, 4, 2), "v6e": ("v6e", "v6e", 1, 4, 2),
+}
+# The usual slice shapes by chip count (3-D tori for v4/v5p, 2-D for v5e/v6e).
+SHAPES_3D = {4: "2x2x1", 8: "2x2x2", 16: "2x2x4", 32: "2x4x4", 64: "4x4x4", 128: "4x4x8",
+             256: "4x8x8", 512: "8x8x8", 1024: "8x8x16", 2048: "8x16x16", 4096: "16x16x16"}
+SHAPES_2D = {1: "1x1", 4: "2x2", 8: "2x4", 16: "4x4", 32: "4x8", 64: "8x8", 128: "8x16", 256: "16x16"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Target:
+  """A TPU slice: generation, topology (chips per dimension) and names for it."""
+  kind: str
+  shape: str
+
+  @property
+  def chips(self) -> int:
+    return math.prod(int(d) for d in self.shape.split("x"))
+
+  @property
+  def topology(self) -> str:  # jax.experimental.topologies' name
+    return f"{TPU_KINDS[self.kind][0]}:{self.shape}"
+
+  @property
+  def accelerator_type(self) -> str:  # gcloud's --accelerator-type
+    _, prefix, cores, _, _ = TPU_KINDS[self.kind]
+    return f"{prefix}-{self.chips * cores}"
+
+  @property
+  def hosts(self) -> int:
+    return max(1, self.chips // TPU_KINDS[self.kind][3])
+
+
+def parse_target(name: str) -> Target:
+  """'v5p:4x4x4' (topology) or 'v5p-128' / 'v5litepod-64' / 'v6e-64' (accelerator type)."""
+  text = str(name).strip().lower()
+  aliases = {"v5litepod": "v5e", "v5lite": "v5e", "v6": "v6e"}
+  m = re.fullmatch(r"([a-z0-9]+):(\d+(?:x\d+)+)", text)
+  if m:
+    kind, shape = aliases.get(m[1], m[1]), m[2]
+    rank = TPU_KINDS.get(kind, (0, 0, 0, 0, 0))[4]
+    if kind in TPU_KINDS and len(shape.split("x")) == rank:
+      return Target(kind, shape)
+  m = re.fullmatch(r"([a-z0-9]+)-(\d+)", text)
+  if m and aliases.get(m[1], m[1]) in TPU_KINDS:
+    kind = aliases.get(m[1], m[1])
+    _, _, cores, _, rank = TPU_KINDS[kind]
+    shapes = SHAPES_3D if rank == 3 else SHAPES_2D
+    chips, rest = divmod(int(m[2]), cores)
+    if not rest and chips in shapes:
+      return Target(kind, shapes[chips])
+  raise ValueError(f"unknown TPU target {name!r}: give a topology such as v5p:4x4x4, v5e:8x8, v6e:8x8 "
+                   f"or an accelerator type such as v5p-128, v5litepod-64, v6e-64 "
+                   f"(generations: {', '.join(TPU_KINDS)})")
+
+
+def require_libtpu() -> None:
+  """Raises RuntimeError naming the fix when the TPU compiler (libtpu) is not installed."""
+  try:
+    import libtpu  # noqa: F401  (optional: the `tpu` extra)
+  except ImportError as err:
+    raise RuntimeError("compiling for a TPU target needs libtpu: pip install -r requirements/tpu.txt "
+                       "(or the `tpu` extra of mvrelight-relight)") from err
+
+
+def target_devices(target: Target) -> list:
+  """The abstract devices of a TPU slice (no TPU needed; libtpu compiles for them)."""
+  require_libtpu()
+  # Without a TPU VM's metadata libtpu warns at start-up; these name the slice instead.
+  os.environ.setdefault("TPU_ACCELERATOR_TYPE", target.accelerator_type)
+  os.environ.setdefault("TPU_WORKER_HOSTNAMES", ",".join(["localhost"] * target.hosts))
+  # No chip is opened, so several compiling processes (test workers, a background paper
+  # compile) may share libtpu; its lockfile is for owning real TPUs.
+  os.environ.setdefault("ALLOW_MULTIPLE_LIBTPU_LOAD", "1")
+  from jax.experimental import topologies
+  return list(topologies.get_topology_desc(topology_name=target.topology, platform="tpu").devices)
 
 
 def _bytes(mem, name):
   return int(getattr(mem, name, 0) or 0)
 
 
-def unet_train_step(*, config: str = "paper", fsdp: int = 1, frames: int | None = None,
-                    image_size: int | None = None, per_device_batch: int = 1, remat: bool = False):
-  """(jitted sharded denoiser step, abstract args, facts) on all of this process's devices.
+def unet_config(config: str = "paper", *, remat: bool = False, platform: str | None = None):
+  """The UNet config sized, with the attention kernel a run on `platform` executes."""
+  cfg = unet_lib.UNetConfig.paper() if config == "paper" else unet_lib.UNetConfig()
+  if remat:
+    cfg = dataclasses.replace(cfg, remat=True)
+  if cfg.attention_impl is None:  # the model would pick by the host's backend, not the target's
+    dtype = (PAPER if config == "paper" else TINY)["compute_dtype"]
+    impl = attn_lib.select_implementation(jnp.dtype(dtype), cfg.head_dim, backend=platform)
+    cfg = dataclasses.replace(cfg, attention_impl=impl)
+  return cfg
 
+
+def unet_train_step(*, config: str = "paper", fsdp: int = 1, frames: int | None = None,
+                    image_size: int | None = None, per_device_batch: int = 1, remat: bool = False,
+                    devices=None, compute_dtype: str | None = None):
+  """(jitted sharded denoiser step, abstract args, facts, (mesh, state shardings)).
+
+  devices: the mesh's devices (default: all of this process's); abstract TPU
+    devices (`target_devices`) compile for that slice.
   remat: recompute each UNet block's activations in the backward pass (UNetConfig.remat).
   """
-  lib = train_lib.model_lib()
   preset = dict(PAPER if config == "paper" else TINY)
   frames = frames or preset["frames"]
   image_size = image_size or preset["image_size"]
-  unet_cfg = lib.UNetConfig.paper() if config == "paper" else lib.UNetConfig()
-  if remat:
-    unet_cfg = dataclasses.replace(unet_cfg, remat=True)
-  vae_cfg = lib.VAEConfig.paper() if config == "paper" else lib.VAEConfig()
+  mesh = mesh_lib.make_mesh(None, fsdp, devices=devices)
+  platform = mesh.devices.flat[0].platform
+  unet_cfg = unet_config(config, remat=remat, platform=platform)
+  vae_cfg = vae_lib.VAEConfig.paper() if config == "paper" else vae_lib.VAEConfig()
   latent = image_size // vae_cfg.downsampling
-  mesh = mesh_lib.make_mesh(None, fsdp)
   batch = per_device_batch * mesh_lib.batch_parallelism(mesh)
-  dtype = jnp.dtype(preset["compute_dtype"])
+  dtype = jnp.dtype(compute_dtype or preset["compute_dtype"])
 
-  abstract = nnx.eval_shape(lambda: lib.MultiviewUNet(unet_cfg, rngs=nnx.Rngs(0)))
+  abstract = nnx.eval_shape(lambda: unet_lib.MultiviewUNet(unet_cfg, rngs=nnx.Rngs(0)))
   graph, params, rest = nnx.split(abstract, nnx.Param, ...)
   params = nnx.to_pure_dict(params)
   tx = train_lib.optimizer(1.0)
@@ -71,10 +176,11 @@ def unet_train_step(*, config: str = "paper", fsdp: int = 1, frames: int | None 
   latent_batch = {"target_latents": latents, "cond_latents": latents,
                   "raymaps": jax.ShapeDtypeStruct((batch, frames, latent, latent, 6), jnp.float32),
                   "reference_map": jax.ShapeDtypeStruct((batch, frames, latent, latent, 1), jnp.float32)}
-  fns = train_lib.StepFns(graph, rest, None, None, None, tx, lib.NoiseSchedule(), 0.9999, 0.0, 0.1, dtype)
+  fns = train_lib.StepFns(graph, rest, None, None, None, tx, schedule_lib.NoiseSchedule(), 0.9999, 0.0,
+                          0.1, dtype)
   state_sh = mesh_lib.state_shardings(mesh, part)
   rep = mesh_lib.replicated(mesh)
-  step = jax.jit(lambda p, b, r, lr, s: fns.unet_update(p, b, r, lr, s),
+  step = jax.jit(fns.unet_update,
                  in_shardings=(state_sh, mesh_lib.batch_shardings(mesh, latent_batch), rep, rep, rep),
                  out_shardings=(state_sh, rep), donate_argnums=(0,))
   args = (part, latent_batch, jax.eval_shape(lambda: jax.random.key(0)),
@@ -84,6 +190,8 @@ def unet_train_step(*, config: str = "paper", fsdp: int = 1, frames: int | None 
       "config": config, "image_size": image_size, "latent_hw": [latent, latent], "frames": frames,
       "tokens_per_scene_top_level": frames * latent * latent, "global_batch_scenes": batch,
       "per_device_batch": per_device_batch, "mesh": dict(mesh.shape), "devices": mesh.devices.size,
+      "platform": platform, "device_kind": mesh.devices.flat[0].device_kind,
+      "attention_impl": unet_cfg.attention_impl,
       "compute_dtype": str(dtype), "unet_params": num_params, "unet_config": train_lib._config_dict(unet_cfg),
       "state_bytes_total": 4 * 4 * num_params,  # params + EMA + Adam mu, nu (f32)
   }
@@ -92,56 +200,99 @@ def unet_train_step(*, config: str = "paper", fsdp: int = 1, frames: int | None 
 
 def size_step(*, config: str = "paper", fsdp: int = 1, frames: int | None = None,
               image_size: int | None = None, per_device_batch: int = 1, remat: bool = False,
-              compile: bool = True) -> dict:
-  """Sizing report of the denoiser train step on all of this process's devices."""
-  step, args, report, _ = unet_train_step(config=config, fsdp=fsdp, frames=frames,
-                                          image_size=image_size, per_device_batch=per_device_batch,
-                                          remat=remat)
-  devices = report["devices"]
+              compile: bool = True, target: str | None = None) -> dict:
+  """Sizing report of the denoiser train step on a TPU `target`, or this process's devices."""
+  tpu = parse_target(target) if target else None
+  devices = target_devices(tpu) if tpu else None
+  step, args, report, (mesh, _) = unet_train_step(config=config, fsdp=fsdp, frames=frames,
+                                                  image_size=image_size, per_device_batch=per_device_batch,
+                                                  remat=remat, devices=devices)
+  if tpu:
+    report.update(target=tpu.topology, accelerator_type=tpu.accelerator_type, chips=tpu.chips,
+                  hosts=tpu.hosts)
   t0 = time.perf_counter()
-  lowered = step.lower(*args)
+  with jax.set_mesh(mesh):  # the context mesh the per-shard (Mosaic) kernels are mapped over
+    lowered = step.trace(*args).lower()
   report["lower_seconds"] = round(time.perf_counter() - t0, 2)
-  pre = lowered.cost_analysis() or {}
-  if isinstance(pre, (list, tuple)):
-    pre = pre[0] if pre else {}
-  report["flops_per_step_unpartitioned"] = float(pre.get("flops", float("nan")))
+  report["flops_per_step_unpartitioned"] = float(_first(lowered.cost_analysis()).get("flops", float("nan")))
   if compile:
-    t0 = time.perf_counter()
-    compiled = lowered.compile()
-    report["compile_seconds"] = round(time.perf_counter() - t0, 2)
-    cost = compiled.cost_analysis() or {}
-    if isinstance(cost, (list, tuple)):
-      cost = cost[0] if cost else {}
-    flops = float(cost.get("flops", float("nan")))
-    report["flops_per_device"] = flops
-    report["flops_per_step"] = flops * devices
-    report["bytes_accessed_per_device"] = float(cost.get("bytes accessed", float("nan")))
-    mem = compiled.memory_analysis()
-    names = ("argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes",
-             "temp_size_in_bytes", "generated_code_size_in_bytes")
-    m = {n: _bytes(mem, n) for n in names}
-    m["peak_estimate_bytes"] = (m["argument_size_in_bytes"] + m["output_size_in_bytes"]
-                                - m["alias_size_in_bytes"] + m["temp_size_in_bytes"])
-    report["per_device_memory"] = m
+    report.update(_compiled_analyses(lowered, report["devices"]))
   return report
+
+
+def _first(cost):
+  """cost_analysis() is a dict, or (older jax) a list of one dict per program."""
+  if isinstance(cost, (list, tuple)):
+    return cost[0] if cost else {}
+  return cost or {}
+
+
+def _compiled_analyses(lowered, devices: int) -> dict:
+  """Compile; FLOPs, the compiler's time estimate and per-device memory, or why it does not fit."""
+  t0 = time.perf_counter()
+  try:
+    compiled = lowered.compile()
+  except Exception as err:  # the TPU compiler refuses a program larger than the chip's HBM
+    message = str(err)
+    if "RESOURCE_EXHAUSTED" not in message and "Ran out of memory" not in message:
+      raise
+    return {"compile_seconds": round(time.perf_counter() - t0, 2), "fits": False,
+            "compile_error": message[:2000], **_oom_figures(message)}
+  out = {"compile_seconds": round(time.perf_counter() - t0, 2), "fits": True}
+  cost = _first(compiled.cost_analysis())
+  flops = float(cost.get("flops", float("nan")))
+  out["flops_per_device"] = flops
+  out["flops_per_step"] = flops * devices
+  out["bytes_accessed_per_device"] = float(cost.get("bytes accessed", float("nan")))
+  if "optimal_seconds" in cost:  # TPU: the compiler's estimate of one step
+    out["est_step_seconds"] = float(cost["optimal_seconds"])
+  # Pallas/Mosaic kernels (splash attention) in the program: what a TPU run executes.
+  out["mosaic_kernels"] = compiled.as_text().count('custom_call_target="tpu_custom_call"')
+  mem = compiled.memory_analysis()
+  names = ("argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes",
+           "temp_size_in_bytes", "generated_code_size_in_bytes")
+  m = {n: _bytes(mem, n) for n in names}
+  m["peak_estimate_bytes"] = (m["argument_size_in_bytes"] + m["output_size_in_bytes"]
+                              - m["alias_size_in_bytes"] + m["temp_size_in_bytes"])
+  out["per_device_memory"] = m
+  return out
+
+
+def _oom_figures(message: str) -> dict:
+  """'Used 40.2G of 15.75G hbm.' -> bytes used and the chip's capacity, when the compiler says."""
+  units = {"": 1, "k": 2 ** 10, "m": 2 ** 20, "g": 2 ** 30, "t": 2 ** 40}
+  m = re.search(r"Used ([\d.]+)([KMGT]?)i?B? of ([\d.]+)([KMGT]?)i?B? hbm", message, re.IGNORECASE)
+  if not m:
+    return {}
+  to_bytes = lambda x, u: int(float(x) * units[u.lower()])
+  return {"needed_bytes": to_bytes(m[1], m[2]), "hbm_bytes": to_bytes(m[3], m[4])}
 
 
 def summary(report: dict) -> str:
   gib = lambda b: f"{b / 2 ** 30:.2f} GiB"
+  where = (f"{report['target']} ({report['device_kind']}, {report['accelerator_type']})"
+           if "target" in report else f"{report['devices']} {report.get('platform', 'cpu')} devices")
   lines = [f"{report['config']} config: {report['unet_params'] / 1e6:.1f} M UNet params, "
            f"{report['frames']} frames at {report['image_size']} px (latents {report['latent_hw']}), "
-           f"batch {report['global_batch_scenes']} scenes on mesh {report['mesh']}, {report['compute_dtype']}"
+           f"batch {report['global_batch_scenes']} scenes on mesh {report['mesh']} of {where}, "
+           f"{report['compute_dtype']}, attention {report.get('attention_impl')}"
            f"{', remat' if report['unet_config'].get('remat') else ''}"]
-  if "flops_per_step" in report:
+  if report.get("fits") is False:
+    used = report.get("needed_bytes")
+    lines.append(f"does not fit: the compiler ran out of HBM"
+                 + (f" (needs {gib(used)} of {gib(report['hbm_bytes'])})" if used else "")
+                 + f"; compile {report['compile_seconds']} s")
+  elif "flops_per_step" in report:
     m = report["per_device_memory"]
+    est = f"; est. step {report['est_step_seconds']:.3g} s" if "est_step_seconds" in report else ""
     lines.append(f"FLOPs/step {report['flops_per_step']:.3e} ({report['flops_per_device']:.3e} per device); "
                  f"per-device memory: args {gib(m['argument_size_in_bytes'])}, temps {gib(m['temp_size_in_bytes'])}, "
-                 f"peak ~{gib(m['peak_estimate_bytes'])}; compile {report['compile_seconds']} s")
+                 f"peak ~{gib(m['peak_estimate_bytes'])}{est}; compile {report['compile_seconds']} s")
   return "\n".join(lines)
 
 
-def size_in_subprocess(*, devices: int, timeout: float = 3600, **kwargs) -> dict:
-  """size_step in a fresh process with `devices` simulated CPU devices."""
+def size_in_subprocess(*, devices: int = 8, timeout: float = 7200, **kwargs) -> dict:
+  """size_step in a fresh process: `devices` simulated CPU devices, or kwargs' TPU `target`."""
   env = dict(os.environ, JAX_NUM_CPU_DEVICES=str(devices), JAX_PLATFORMS="cpu")
   argv = [sys.executable, "-m", "relight.sizing", "--json"]
   for k, v in kwargs.items():
@@ -158,6 +309,7 @@ def size_in_subprocess(*, devices: int, timeout: float = 3600, **kwargs) -> dict
 def main(argv=None):
   p = argparse.ArgumentParser(description="Sizing report on this process's devices (see module doc).")
   p.add_argument("--config", default="paper", choices=("paper", "tiny"))
+  p.add_argument("--target", default=None, help="TPU topology (v5p:4x4x4) or accelerator type (v5p-128)")
   p.add_argument("--fsdp", type=int, default=1)
   p.add_argument("--frames", type=int, default=None)
   p.add_argument("--image-size", type=int, default=None)
@@ -166,7 +318,7 @@ def main(argv=None):
   p.add_argument("--json", action="store_true", help="print the report as one JSON line")
   a = p.parse_args(argv)
   report = size_step(config=a.config, fsdp=a.fsdp, frames=a.frames, image_size=a.image_size,
-                     per_device_batch=a.per_device_batch, remat=a.remat)
+                     per_device_batch=a.per_device_batch, remat=a.remat, target=a.target)
   print(json.dumps(report) if a.json else summary(report))
 
 

@@ -1,12 +1,17 @@
 """Sizing on the tiny config: abstract build, lowered + compiled sharded step,
-XLA cost and memory analyses that track the model and the mesh."""
+XLA cost and memory analyses that track the model and the mesh; TPU targets
+compiled by the TPU compiler (libtpu) for abstract slices."""
+import json
 import math
+import subprocess
+import sys
 
 import jax
 import pytest
 from flax import nnx
 
 from relight import sizing, unet
+from tpu_compiler import require_libtpu
 
 
 @pytest.fixture(autouse=True)
@@ -55,3 +60,60 @@ def test_remat_option_recomputes_the_forward_pass():
   # fwd + bwd ~ 3 forwards; recomputing the forward adds up to one more: ratio in (1, 4/3].
   assert 1.05 < ratio < 1.4, ratio
   assert "remat" in sizing.summary(remat)
+
+
+@pytest.mark.parametrize("name, topology, accelerator, chips, hosts", [
+    ("v5p:4x4x4", "v5p:4x4x4", "v5p-128", 64, 16),
+    ("v5p-64", "v5p:2x4x4", "v5p-64", 32, 8),       # gcloud counts v5p TensorCores: 2 per chip
+    ("v5litepod-64", "v5e:8x8", "v5litepod-64", 64, 16),
+    ("V6E:8x8", "v6e:8x8", "v6e-64", 64, 16),
+    ("v5e:2x2", "v5e:2x2", "v5litepod-4", 4, 1),
+])
+def test_target_names(name, topology, accelerator, chips, hosts):
+  t = sizing.parse_target(name)
+  assert (t.topology, t.accelerator_type, t.chips, t.hosts) == (topology, accelerator, chips, hosts)
+  assert sizing.parse_target(t.accelerator_type) == t  # the two names are one slice
+
+
+@pytest.mark.parametrize("name", ["v7x:2x2", "v5p:4x4", "v5p-3", "gpu", "v6e-12"])
+def test_bad_target_is_refused_with_the_names_that_work(name):
+  with pytest.raises(ValueError, match="unknown TPU target.*v5p:4x4x4"):
+    sizing.parse_target(name)
+
+
+def test_cli_bad_target_is_an_error_not_a_traceback(tmp_path):
+  proc = subprocess.run([sys.executable, "-m", "relight.cli", "size", "--target", "v5p:9", "--out",
+                         str(tmp_path / "r.json")], capture_output=True, text=True, timeout=120)
+  assert proc.returncode == 2 and "error: --target: unknown TPU target 'v5p:9'" in proc.stderr
+  assert "Traceback" not in proc.stderr and not (tmp_path / "r.json").exists()
+
+
+@pytest.mark.slow  # one TPU compile of the tiny UNet train step (~1 min on 2 loaded cores)
+@pytest.mark.tpu_compiler
+def test_tiny_step_compiled_by_the_tpu_compiler_with_fsdp(tmp_path):
+  require_libtpu()
+  # 64 px, 2 frames: 128 tokens per scene at the top level, the splash kernel's minimum.
+  out = tmp_path / "tpu.json"
+  proc = subprocess.run([sys.executable, "-m", "relight.cli", "size", "--config", "tiny", "--target",
+                         "v5p:2x2x1", "--fsdp", "2", "--frames", "2", "--image-size", "64", "--out", str(out)],
+                        capture_output=True, text=True, timeout=900)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  report = json.loads(out.read_text())
+  assert report["target"] == "v5p:2x2x1" and report["accelerator_type"] == "v5p-8"
+  assert report["platform"] == "tpu" and report["device_kind"] == "TPU v5"
+  assert report["devices"] == 4 and report["mesh"] == {"data": 2, "fsdp": 2}
+  # The kernels follow the target, not this CPU host: splash attention is in the program.
+  assert report["attention_impl"] == "splash" and report["mosaic_kernels"] >= 1
+  assert report["fits"] and report["est_step_seconds"] > 0 and report["compile_seconds"] > 0
+  assert report["flops_per_device"] > 0
+  m = report["per_device_memory"]
+  assert m["temp_size_in_bytes"] > 0 and m["peak_estimate_bytes"] >= m["argument_size_in_bytes"]
+  # FSDP over 2 chips: each holds at least half of what a replicated chip holds (the state
+  # is donated: aliased), clearly less than all of it: leaves under MIN_FSDP_SIZE stay whole
+  # and TPU tiling pads small arrays (23 vs 30 MB measured), so the reference is the
+  # compiler's own replicated figure, not 16 bytes x parameters.
+  whole = sizing.size_step(config="tiny", target="v5p:2x2x1", frames=2, image_size=64)
+  w = whole["per_device_memory"]
+  assert whole["mesh"] == {"data": 4, "fsdp": 1}
+  assert w["alias_size_in_bytes"] / 2 <= m["alias_size_in_bytes"] < 0.85 * w["alias_size_in_bytes"], (m, w)
+  assert "TPU v5" in proc.stdout and "attention splash" in proc.stdout
