@@ -1,6 +1,12 @@
 """TPU pod sizing from the relight sizing report (relight.sizing JSON).
 
-The report gives, for one compiled denoiser train step on a simulated mesh,
+A report made by the TPU compiler (`relight.cli size --target v5p:2x2x1 ...`) is
+read as it is (`tpu_plan`): its per-chip peak, FLOPs and the compiler's step-time
+estimate hold on any slice of that chip with the same fsdp factor and scenes per
+chip, and the compiler itself refuses a step that does not fit the chip's HBM. The
+table below then gives only the HBM for the headroom check and chips per host.
+
+A CPU report (simulated mesh, no --target) gives, for one compiled denoiser train step,
 the per-device memory split into the train state (arguments: params, EMA,
 Adam moments, batch) and temporaries (activations), and FLOPs per step. This
 picks the smallest slice whose chips hold the state (divided by the fsdp
@@ -9,6 +15,7 @@ It is an estimate: CPU compilation uses CPU attention kernels and no remat,
 so temporaries are an upper bound of what a TPU step needs.
 
   python -m launch.pod_sizing sizing.json [--chip v5p] [--global-batch 64] [--headroom 0.8]
+  python -m launch.pod_sizing --table relight/checkpoints/sizing_paper_v5p_*.json [--chips 64]
 """
 from __future__ import annotations
 
@@ -24,8 +31,53 @@ CHIPS = {
 SLICES = (4, 8, 16, 32, 64, 128, 256, 512, 1024)
 
 
+def tpu_plan(report: dict, *, chips: int | None = None, headroom: float = 0.8) -> dict:
+  """The slice plan of a TPU-compiler report, scaled to `chips` (default: the compiled slice)."""
+  from relight.topology import parse_target
+  target = parse_target(report["target"])
+  hbm, chips_per_host, _ = CHIPS[target.kind]
+  chips = chips or report["chips"]
+  fsdp, per_chip = report["mesh"]["fsdp"], report["per_device_batch"]
+  out = {"chip": target.kind, "source": "tpu compiler", "compiled_for": report["target"], "chips": chips,
+         "slice": f"{target.kind}-{chips}", "hosts": max(1, chips // chips_per_host), "frames": report["frames"],
+         "remat": bool(report["unet_config"].get("remat")), "mesh": {"data": chips // fsdp, "fsdp": fsdp},
+         "per_chip_batch": per_chip, "global_batch": per_chip * chips, "hbm_bytes": hbm * 2 ** 30,
+         "compile_seconds": report.get("compile_seconds")}
+  if chips % fsdp:
+    return dict(out, fits=False, reason=f"fsdp={fsdp} does not divide {chips} chips")
+  if report.get("fits") is False:
+    return dict(out, fits=False, per_chip_bytes=report.get("needed_bytes"),
+                reason="the TPU compiler ran out of HBM compiling the step")
+  need = report["per_device_memory"]["peak_estimate_bytes"]
+  out.update(per_chip_bytes=need, est_step_seconds=report.get("est_step_seconds"),
+             flops_per_chip=report.get("flops_per_device"))
+  if need > hbm * 2 ** 30 * headroom:
+    return dict(out, fits=False, reason=f"peak {need / 2 ** 30:.1f} GiB per chip is over {headroom:.0%} "
+                                        f"of the chip's {hbm} GiB")
+  return dict(out, fits=True)
+
+
+def table(reports: list[dict], *, chips: int | None = None, headroom: float = 0.8) -> str:
+  """Markdown table, one row per TPU report: stage frames, sharding, per-chip peak, fits, times."""
+  rows = ["| slice | frames | sharding | remat | scenes/chip | per-chip peak GiB | fits? | est. step s | compile s |",
+          "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+  plans = sorted((tpu_plan(r, chips=chips, headroom=headroom) for r in reports),
+                 key=lambda q: (q["chip"], q["frames"], q["mesh"]["fsdp"], q["remat"]))
+  fmt = lambda x, f: "-" if x is None else format(x, f)
+  for q in plans:
+    peak = q.get("per_chip_bytes")
+    rows.append(f"| {q['slice']} | {q['frames']} | data={q['mesh']['data']} fsdp={q['mesh']['fsdp']} | "
+                f"{'yes' if q['remat'] else 'no'} | {q['per_chip_batch']} | "
+                f"{fmt(peak and peak / 2 ** 30, '.2f')} | {'yes' if q['fits'] else 'no'} | "
+                f"{fmt(q.get('est_step_seconds'), '.3g')} | {fmt(q['compile_seconds'], '.0f')} |")
+  return "\n".join(rows)
+
+
 def plan(report: dict, *, chip: str = "v5p", global_batch: int = 64, headroom: float = 0.8,
-         mfu: float = 0.4) -> dict:
+         mfu: float = 0.4, chips: int | None = None) -> dict:
+  """A TPU report's own plan (tpu_plan), or a search over slices for a CPU report."""
+  if "target" in report:
+    return tpu_plan(report, chips=chips, headroom=headroom)
   hbm, chips_per_host, tflops = CHIPS[chip]
   budget = hbm * 2 ** 30 * headroom
   mem = report["per_device_memory"]
@@ -58,14 +110,31 @@ def plan(report: dict, *, chip: str = "v5p", global_batch: int = 64, headroom: f
 
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  p.add_argument("report", help="relight sizing JSON (python -m relight.cli size ...)")
-  p.add_argument("--chip", default="v5p", choices=sorted(CHIPS))
-  p.add_argument("--global-batch", type=int, default=64)
+  p.add_argument("reports", nargs="+", help="relight sizing JSON (python -m relight.cli size ...)")
+  p.add_argument("--chip", default="v5p", choices=sorted(CHIPS), help="CPU reports: the chip to plan for")
+  p.add_argument("--global-batch", type=int, default=64, help="CPU reports: scenes per step")
+  p.add_argument("--chips", type=int, default=None, help="TPU reports: scale to a slice of this many chips")
   p.add_argument("--headroom", type=float, default=0.8)
+  p.add_argument("--table", action="store_true", help="TPU reports: one markdown table")
   a = p.parse_args(argv)
-  with open(a.report) as f:
-    report = json.load(f)
-  print(json.dumps(plan(report, chip=a.chip, global_batch=a.global_batch, headroom=a.headroom), indent=1))
+  reports = []
+  for path in a.reports:
+    try:
+      with open(path) as f:
+        reports.append(json.load(f))
+    except (OSError, ValueError) as err:
+      print(f"error: {path}: not a readable sizing report ({err})", file=sys.stderr)
+      return 2
+  if a.table:
+    cpu = [path for path, r in zip(a.reports, reports) if "target" not in r]
+    if cpu:
+      print(f"error: --table takes TPU-compiler reports (relight.cli size --target); not: {cpu}", file=sys.stderr)
+      return 2
+    print(table(reports, chips=a.chips, headroom=a.headroom))
+    return 0
+  for r in reports:
+    print(json.dumps(plan(r, chip=a.chip, global_batch=a.global_batch, headroom=a.headroom, chips=a.chips),
+                     indent=1))
   return 0
 
 

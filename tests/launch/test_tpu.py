@@ -1,0 +1,148 @@
+"""launch.tpu: the dry-run command set of a TPU slice (no cloud here), its errors, and a
+real local 2-process x 4-device mesh training the real tiny model, equal to one device."""
+import json
+import shlex
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+import train_standin  # its toy dataset writer only (the trainer runs the real model here)
+from launch import tpu
+
+TPU_REPORT = {  # what relight.cli size --target v5p:2x2x1 --fsdp 2 writes (the fields read)
+    "target": "v5p:2x2x1", "chips": 4, "devices": 4, "mesh": {"data": 2, "fsdp": 2}, "per_device_batch": 2,
+    "frames": 64, "unet_config": {"remat": True}, "fits": True, "compile_seconds": 778.0,
+    "per_device_memory": {"peak_estimate_bytes": 30 * 2 ** 30}, "est_step_seconds": 1.5,
+    "flops_per_device": 1.5e14}
+
+
+def dry_run(tmp_path, *extra, report=TPU_REPORT):
+  path = tmp_path / "report.json"
+  path.write_text(json.dumps(report))
+  argv = ["--topology", "v5p-64", "--zone", "us-east5-a", "--project", "proj", "--bucket", "gs://bkt/runs",
+          "--report", str(path), "--dry-run", *extra, "--", "--gin_configs", "gin_configs/relight/paper.gin",
+          "--gin_bindings", "train.dataset = '/mnt/run/data'"]
+  return subprocess.run([sys.executable, "-m", "launch.tpu", *argv], capture_output=True, text=True, timeout=120)
+
+
+def commands(stdout):
+  return [shlex.split(line) for line in stdout.splitlines() if line and not line.startswith("#")]
+
+
+def test_dry_run_command_set_for_v5p_64(tmp_path):
+  proc = dry_run(tmp_path)
+  assert proc.returncode == 0, proc.stderr
+  cmds = commands(proc.stdout)
+  scope = ["--project=proj", "--zone=us-east5-a"]
+  create, state, archive, scp, install, start, logs, done, delete = cmds
+  assert create[:5] == ["gcloud", "compute", "tpus", "queued-resources", "create"]
+  assert create[5] == "mvrelight-v5p-64" and "--node-id=mvrelight-v5p-64" in create
+  assert "--accelerator-type=v5p-64" in create and "--runtime-version=v2-alpha-tpuv5" in create
+  assert all(s in c for c in (create, state, scp, install, start, logs, done, delete) for s in scope)
+  assert state[3:5] == ["queued-resources", "describe"] and "--format=value(state.state)" in state
+  assert archive[:2] == ["git", "-C"] and archive[-1] == "HEAD"
+  assert scp[3:5] == ["tpu-vm", "scp"] and "--worker=all" in scp
+  command = lambda c: next(a for a in c if a.startswith("--command="))[len("--command="):]
+  assert "--worker=all" in install and "scripts/tpu_vm_setup.sh bkt /mnt/run" in command(install)
+  assert "--worker=all" in start
+  train = shlex.split(command(start).split("nohup ", 1)[1].split(" >", 1)[0])
+  assert train[:4] == [".venv/bin/python", "-m", "launch.tpu", "--worker"]
+  assert "--coordinator" not in train  # jax.distributed reads the TPU environment there
+  # v5p-64 = 32 chips; the report's 2 scenes per chip and fsdp 2; the user's bindings kept.
+  bindings = train[train.index("--gin_bindings") + 1:train.index("--out")]
+  assert bindings == ["train.dataset = '/mnt/run/data'", "train.batch_size = 64", "train.fsdp = 2"]
+  assert train[-2:] == ["--out", "/mnt/run/runs/mvrelight-v5p-64"]
+  assert "--worker=0" in logs and "tail -n +1 -F ~/train.log" in command(logs)
+  assert "test -f /mnt/run/runs/mvrelight-v5p-64/run.json" in command(done)
+  assert delete[3:5] == ["queued-resources", "delete"] and "--force" in delete
+  assert "32 chips, 8 hosts" in proc.stdout and "mesh data=16 fsdp=2" in proc.stdout
+
+
+def test_spot_and_accelerator_from_topology_name(tmp_path):
+  proc = dry_run(tmp_path, "--spot", "--name", "job1")
+  create = commands(proc.stdout)[0]
+  assert "--spot" in create and create[5] == "job1"
+
+
+@pytest.mark.parametrize("report, message", [
+    (dict(TPU_REPORT, target="v6e:2x2"), "sized for v6e chips, not the v5p slice"),
+    (dict(TPU_REPORT, fits=False), "does not fit a v5p chip"),
+    ({"mesh": {"data": 8, "fsdp": 1}}, "not a TPU sizing report"),
+])
+def test_a_report_that_does_not_apply_is_refused(tmp_path, report, message):
+  proc = dry_run(tmp_path, report=report)
+  assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_bad_topology_and_missing_flags_are_errors():
+  proc = subprocess.run([sys.executable, "-m", "launch.tpu", "--topology", "v5p-7", "--zone", "z", "--project",
+                         "p", "--bucket", "gs://b"], capture_output=True, text=True, timeout=120)
+  assert proc.returncode == 2 and "unknown TPU target 'v5p-7'" in proc.stderr and "Traceback" not in proc.stderr
+  proc = subprocess.run([sys.executable, "-m", "launch.tpu", "--topology", "v5p-64"], capture_output=True,
+                        text=True, timeout=120)
+  assert proc.returncode == 2 and "needs --zone, --project, --bucket" in proc.stderr
+
+
+def test_local_commands_name_every_process():
+  out = tpu.local_commands(2, 4, "RUN", ["--gin_configs", "x.gin"], 1234)
+  assert [env for env, _ in out] == [{"JAX_PLATFORMS": "cpu", "JAX_NUM_CPU_DEVICES": "4"}] * 2
+  for i, (_, argv) in enumerate(out):
+    assert argv[1:] == ["-m", "launch.tpu", "--worker", "--coordinator", "127.0.0.1:1234", "--num-processes",
+                        "2", "--process-id", str(i), "--", "--gin_configs", "x.gin", "--out", "RUN"]
+
+
+# ----------------------------------------------------------------------------- real local mesh
+
+RUN = ["--gin_configs", "gin_configs/relight/tiny_cpu.gin", "--gin_bindings",
+       "train.vae_stage = {'steps': 1, 'lr': 2e-3, 'frames': 2}",
+       "train.stages = [{'frames': 2, 'steps': 2, 'lr': 1e-3}]",
+       "train.batch_size = 8", "train.checkpoint_every = 100", "train.progress = False"]
+
+
+def launch_local(layout, out, dataset):
+  args = RUN + [f"train.dataset = {str(dataset)!r}"]
+  proc = subprocess.run([sys.executable, "-m", "launch.tpu", "--local", layout, "--out", str(out), "--run",
+                         "--", *args], capture_output=True, text=True, timeout=1500, cwd=tpu.REPO)
+  logs = "".join(p.read_text()[-3000:] for p in sorted((out / "launch").glob("*.log")))
+  assert proc.returncode == 0, proc.stderr + logs
+  return json.loads((out / "run.json").read_text())
+
+
+@pytest.mark.slow  # 3 processes compile the real tiny model's VAE and denoiser steps (minutes)
+@pytest.mark.multiprocess
+def test_local_2x4_mesh_trains_the_real_model_like_one_device(tmp_path):
+  dataset = train_standin.write_toy_dataset(tmp_path / "ds", num_scenes=3, num_train=5, size=32)
+  one = launch_local("1x1", tmp_path / "one", dataset)
+  multi = launch_local("2x4", tmp_path / "multi", dataset)
+  assert one["mesh"] == {"data": 1, "fsdp": 1} and multi["mesh"] == {"data": 8, "fsdp": 1}
+  assert one["step"] == multi["step"] == 3
+  losses = lambda run: train_standin.read_losses(tmp_path / run)
+  assert [s for s, _ in losses("multi")] == [1, 2, 3]
+  np.testing.assert_allclose([l for _, l in losses("multi")], [l for _, l in losses("one")], rtol=2e-5)
+  ref, _ = train_standin.final_params(tmp_path / "one")
+  got, _ = train_standin.final_params(tmp_path / "multi", like=ref)
+  assert int(got["step"]) == 3
+  for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=2e-6)
+
+
+# ----------------------------------------------------------------------------- pod_sizing
+
+
+def test_pod_sizing_reads_a_tpu_report_as_it_is():
+  from launch import pod_sizing
+  q = pod_sizing.plan(TPU_REPORT, chips=64)  # the compiled slice's per-chip figures, 64 chips
+  assert q["source"] == "tpu compiler" and q["fits"] and q["slice"] == "v5p-64"
+  assert q["mesh"] == {"data": 32, "fsdp": 2} and q["global_batch"] == 128 and q["hosts"] == 16
+  assert q["per_chip_bytes"] == 30 * 2 ** 30 and q["est_step_seconds"] == 1.5
+  # 30 GiB is over 80% of a v5e chip's 16 GiB: the same step sized on v5e would not fit.
+  small = pod_sizing.plan(dict(TPU_REPORT, target="v5e:2x2"))
+  assert not small["fits"] and "over 80% of the chip's 16 GiB" in small["reason"]
+  oom = pod_sizing.plan(dict(TPU_REPORT, fits=False, needed_bytes=40 * 2 ** 30, per_device_memory=None))
+  assert not oom["fits"] and "ran out of HBM" in oom["reason"]
+  rows = pod_sizing.table([TPU_REPORT, dict(TPU_REPORT, frames=8)], chips=64).splitlines()
+  assert rows[2].startswith("| v5p-64 | 8 | data=32 fsdp=2 | yes | 2 | 30.00 | yes | 1.5 | 778 |")
+  assert rows[3].startswith("| v5p-64 | 64 |")
