@@ -133,8 +133,13 @@ def trainer_argv(job: SliceJob) -> list[str]:
 
 
 def start_command(job: SliceJob) -> list[str]:
+  """Starts the trainer in the background; a trainer this job started before (the launcher
+  run again on a live slice) gets SIGTERM first, writes its checkpoint and exits."""
   train = " ".join(shlex.quote(a) for a in trainer_argv(job))
-  return job.ssh(f"cd ~/mvrelight && nohup {train} > ~/train.log 2>&1 < /dev/null &")
+  stop_previous = ('if [ -f ~/train.pid ]; then pid=$(cat ~/train.pid); kill "$pid" 2>/dev/null; '
+                   'while kill -0 "$pid" 2>/dev/null; do sleep 5; done; fi')
+  return job.ssh(f"cd ~/mvrelight && {stop_previous}; nohup {train} > ~/train.log 2>&1 < /dev/null & "
+                 "echo $! > ~/train.pid")
 
 
 def logs_command(job: SliceJob) -> list[str]:
@@ -185,6 +190,18 @@ def _check(argv: list[str]) -> None:
 
 def run_slice(job: SliceJob) -> int:
   """Executes the command set; recreates and resumes on preemption until run.json exists."""
+  try:
+    return _run_slice(job)
+  except subprocess.CalledProcessError as err:
+    print(f"error: exit status {err.returncode} from: {shlex.join(err.cmd)}", file=sys.stderr)
+    return 1
+  except FileNotFoundError as err:
+    print(f"error: {err.filename} not found (the Google Cloud SDK's gcloud, and git, are needed)",
+          file=sys.stderr)
+    return 1
+
+
+def _run_slice(job: SliceJob) -> int:
   attempt = 0
   while True:
     attempt += 1
@@ -325,6 +342,7 @@ def main(argv=None) -> int:
   p.add_argument("--fsdp", type=int, default=1)
   p.add_argument("--spot", action="store_true", help="spot capacity (preemptible)")
   p.add_argument("--runtime-version", default="")
+  p.add_argument("--poll-seconds", type=int, default=60, help="--run: seconds between state polls")
   p.add_argument("--out", help="run folder (--local)")
   mode = p.add_mutually_exclusive_group()
   mode.add_argument("--dry-run", action="store_true", help="print the commands (the default)")
@@ -369,7 +387,7 @@ def _main_slice(p, a, trainer_args) -> int:
     print(f"error: fsdp={fsdp} does not divide the {target.chips} chips of {a.topology}", file=sys.stderr)
     return 2
   job = SliceJob(a.topology, a.zone, a.project, a.bucket.rstrip("/"), a.name, tuple(trainer_args), batch, fsdp,
-                 a.spot, a.runtime_version)
+                 a.spot, a.runtime_version, a.poll_seconds)
   if a.run:
     return run_slice(job)
   print_dry_run(job)

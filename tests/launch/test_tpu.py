@@ -49,6 +49,7 @@ def test_dry_run_command_set_for_v5p_64(tmp_path):
   assert "--worker=all" in install and "scripts/tpu_vm_setup.sh bkt /mnt/run" in command(install)
   assert "--worker=all" in start
   train = shlex.split(command(start).split("nohup ", 1)[1].split(" >", 1)[0])
+  assert command(start).endswith("& echo $! > ~/train.pid")  # a relaunch stops this trainer first
   assert train[:4] == [".venv/bin/python", "-m", "launch.tpu", "--worker"]
   assert "--coordinator" not in train  # jax.distributed reads the TPU environment there
   # v5p-64 = 32 chips; the report's 2 scenes per chip and fsdp 2; the user's bindings kept.
@@ -146,3 +147,59 @@ def test_pod_sizing_reads_a_tpu_report_as_it_is():
   rows = pod_sizing.table([TPU_REPORT, dict(TPU_REPORT, frames=8)], chips=64).splitlines()
   assert rows[2].startswith("| v5p-64 | 8 | data=32 fsdp=2 | yes | 2 | 30.00 | yes | 1.5 | 778 |")
   assert rows[3].startswith("| v5p-64 | 64 |")
+
+
+FAKE_GCLOUD = r'''#!/usr/bin/env python3
+"""gcloud/git stand-in at the process boundary: logs each call; the slice is preempted once."""
+import fcntl, json, os, sys
+path = os.environ["FAKE_CLOUD_STATE"]
+lock = open(path + ".lock", "w")
+fcntl.flock(lock, fcntl.LOCK_EX)  # the log stream runs beside the polls
+s = json.load(open(path)) if os.path.exists(path) else {"slice": None, "starts": 0, "log": []}
+argv = [os.path.basename(sys.argv[0])] + sys.argv[1:]
+s["log"].append(argv)
+rc, out = 0, ""
+if argv[0] == "gcloud" and argv[4:5] == ["create"]:
+  s["slice"] = "ACTIVE"
+elif argv[0] == "gcloud" and argv[4:5] == ["describe"]:
+  rc, out = (1, "") if s["slice"] is None else (0, s["slice"])
+  if s["slice"] == "ACTIVE" and s["starts"] == 1 and not s.get("preempted"):
+    s["slice"], s["preempted"] = "SUSPENDED", True  # preempted while the first attempt trains
+elif argv[0] == "gcloud" and argv[4:5] == ["delete"]:
+  s["slice"] = None
+elif argv[0] == "gcloud" and any(a.startswith("--command=") and "launch.tpu --worker" in a for a in argv):
+  s["starts"] += 1
+elif argv[0] == "gcloud" and any(a.startswith("--command=test -f") for a in argv):
+  rc = 0 if s["starts"] >= 2 else 1  # the resumed run finishes
+json.dump(s, open(path, "w"))
+print(out)
+sys.exit(rc)
+'''
+
+
+def test_run_recreates_the_slice_on_preemption_and_resumes(tmp_path):
+  bin_dir = tmp_path / "bin"
+  bin_dir.mkdir()
+  for name in ("gcloud", "git"):
+    (bin_dir / name).write_text(FAKE_GCLOUD)
+    (bin_dir / name).chmod(0o755)
+  state = tmp_path / "cloud.json"
+  env = dict(__import__("os").environ, PATH=f"{bin_dir}:{__import__('os').environ['PATH']}",
+             FAKE_CLOUD_STATE=str(state))
+  proc = subprocess.run([sys.executable, "-m", "launch.tpu", "--topology", "v5e:2x2", "--zone", "z", "--project", "p",
+                         "--bucket", "gs://b", "--run", "--poll-seconds", "0", "--", "--gin_configs", "x.gin"],
+                        capture_output=True, text=True, timeout=120, env=env)
+  assert proc.returncode == 0, proc.stdout + proc.stderr
+  log = json.loads(state.read_text())["log"]
+  verb = lambda c: (c[0], c[4] if c[0] == "gcloud" else c[3])
+  kinds = [verb(c) for c in log]
+  creates = [i for i, k in enumerate(kinds) if k == ("gcloud", "create")]
+  deletes = [i for i, k in enumerate(kinds) if k == ("gcloud", "delete")]
+  starts = [i for i, c in enumerate(log) if any(a.startswith("--command=") and "launch.tpu --worker" in a for a in c)]
+  assert len(creates) == 2 and len(starts) == 2 and len(deletes) == 2  # preempted once, then finished
+  assert creates[0] < starts[0] < deletes[0] < creates[1] < starts[1] < deletes[1]
+  # Each attempt ships the code again (a recreated slice is bare); the run folder is the same.
+  assert sum(k == ("git", "archive") for k in kinds) == 2
+  assert "preempted; recreating and resuming" in proc.stdout
+  run_dirs = {a for i in starts for a in log[i] if "/mnt/run/mvrelight-v5litepod-4" in a}
+  assert len(run_dirs) == 1
