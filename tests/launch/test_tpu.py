@@ -5,12 +5,12 @@ import shlex
 import subprocess
 import sys
 
-import jax
 import numpy as np
 import pytest
 
 import train_standin  # its toy dataset writer only (the trainer runs the real model here)
 from launch import tpu
+from state_compare import assert_same_state
 
 TPU_REPORT = {  # what relight.cli size --target v5p:2x2x1 --fsdp 2 writes (the fields read)
     "target": "v5p:2x2x1", "chips": 4, "devices": 4, "mesh": {"data": 2, "fsdp": 2}, "per_device_batch": 2,
@@ -126,8 +126,7 @@ def test_local_2x4_mesh_trains_the_real_model_like_one_device(tmp_path):
   ref, _ = train_standin.final_params(tmp_path / "one")
   got, _ = train_standin.final_params(tmp_path / "multi", like=ref)
   assert int(got["step"]) == 3
-  for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
-    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=2e-6)
+  assert_same_state(got, ref, lr=2e-3)  # the largest lr of the run (the VAE step's)
 
 
 # ----------------------------------------------------------------------------- pod_sizing

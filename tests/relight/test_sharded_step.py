@@ -8,8 +8,9 @@ from flax import nnx
 
 from eval import sharding
 from relight import sizing, train, unet
+from state_compare import assert_same_state
 
-FRAMES, IMAGE = 2, 32
+FRAMES, IMAGE, LR = 2, 32, 1e-3
 
 
 @pytest.fixture(autouse=True)
@@ -32,7 +33,7 @@ def concrete_args(abstract_args, seed=0):
   batch = {k: rng.normal(size=v.shape).astype(np.float32) for k, v in batch.items()}
   batch["reference_map"] = np.zeros_like(batch["reference_map"])
   batch["reference_map"][:, 0] = 1.0  # view 0 is each scene's reference
-  return part, batch, jax.random.key(3), np.float32(1e-3), np.int32(5)
+  return part, batch, jax.random.key(3), np.float32(LR), np.int32(5)
 
 
 def run(devices, fsdp, per_device_batch):
@@ -61,5 +62,4 @@ def test_fsdp_sharded_step_equals_one_device():
   moved = max(float(np.max(np.abs(a - np.asarray(b)))) for a, b in
               zip(jax.tree.leaves(before), jax.tree.leaves(one["params"])))
   assert moved > 1e-5  # the step did update the parameters, so the comparison means something
-  for a, b in zip(jax.tree.leaves(jax.device_get(many)), jax.tree.leaves(jax.device_get(one))):
-    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=2e-6)
+  assert_same_state(many, one, lr=LR)
