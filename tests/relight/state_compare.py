@@ -20,13 +20,19 @@ def assert_same_state(got, want, lr):
   """
   got, want = jax.device_get(got), jax.device_get(want)
   assert jax.tree.structure(got) == jax.tree.structure(want)
+  if _is_part(want):  # one model's {"params", "opt", "ema"}
+    return _assert_same_part(got, want, lr, "state")
   for key in want:
-    if isinstance(want[key], dict) and {"params", "opt", "ema"} <= set(want[key]):
+    if _is_part(want[key]):
       _assert_same_part(got[key], want[key], lr, key)
     elif isinstance(want[key], dict):
       assert_same_state(got[key], want[key], lr)
     else:
       np.testing.assert_allclose(np.asarray(got[key]), np.asarray(want[key]), rtol=RTOL, atol=ATOL, err_msg=key)
+
+
+def _is_part(tree) -> bool:
+  return isinstance(tree, dict) and {"params", "opt", "ema"} <= set(tree)
 
 
 def _adam_mu(opt):
