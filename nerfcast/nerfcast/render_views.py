@@ -16,7 +16,7 @@ from flax import nnx
 from tqdm import tqdm
 
 from eval import imageio
-from nerfcast import sharding
+from eval import sharding
 
 # Per-ray outputs kept when rendering (anything else the model returns is dropped on device).
 RENDER_KEYS = ("rgb", "acc", "depth", "normals", "normals_pred")
