@@ -15,7 +15,7 @@ done
 [ -n "$py" ] || { echo "setup: no python3.11 found" >&2; exit 1; }
 [ -x .venv/bin/python ] || "$py" -m venv .venv
 # libtpu (requirements/tpu.txt, ~100 MB) is optional: CI installs it, so that the TPU-compiler
-# tests run there (tests/relight/tpu_compiler.py fails them under CI without it).
+# tests run there (tests/eval/required_deps.py fails them under CI without it).
 tpu=$([ -n "${CI:-}" ] || [ "${MVRELIGHT_TPU:-0}" = 1 ] && echo 1 || echo 0)
 want=$( (cat requirements/*.txt pyproject.toml ./*/pyproject.toml scripts/setup.sh; echo "tpu=$tpu") | sha256sum | cut -d' ' -f1)
 stamp=.venv/.setup-stamp

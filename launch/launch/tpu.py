@@ -265,10 +265,11 @@ def free_port() -> int:
 
 
 def local_commands(processes: int, devices: int, out: str, trainer_args, port: int):
-  """(env, argv) of each local process: a jax.distributed job over 127.0.0.1."""
+  """(env, argv) of each local process: the trainer, joining a jax.distributed job over
+  127.0.0.1 through its own multi-host flags."""
   env = {"JAX_PLATFORMS": "cpu", "JAX_NUM_CPU_DEVICES": str(devices)}
-  return [(env, [sys.executable, "-m", "launch.tpu", "--worker", "--coordinator", f"127.0.0.1:{port}",
-                 "--num-processes", str(processes), "--process-id", str(i), "--",
+  return [(env, [sys.executable, "-m", "relight.train", "--coordinator", f"127.0.0.1:{port}",
+                 "--num_processes", str(processes), "--process_id", str(i),
                  *trainer_args, "--out", str(out)]) for i in range(processes)]
 
 
@@ -281,11 +282,14 @@ def run_local(processes: int, devices: int, out: str, trainer_args, timeout: flo
     with open(logs / f"process_{i}.log", "w") as log:
       procs.append(subprocess.Popen(argv, env={**os.environ, **env}, stdout=log, stderr=subprocess.STDOUT))
   deadline = None if timeout is None else time.monotonic() + timeout
+  timed_out = False
   try:
     while any(p.poll() is None for p in procs):
-      failed = [p for p in procs if p.poll() not in (None, 0)]
-      if failed or (deadline and time.monotonic() > deadline):
-        break  # one process failed (the others would wait for it forever) or out of time
+      if any(p.poll() not in (None, 0) for p in procs):
+        break  # one process failed: the others would wait for it forever
+      if deadline and time.monotonic() > deadline:
+        timed_out = True
+        break
       time.sleep(0.5)
   finally:
     for p in procs:
@@ -293,6 +297,9 @@ def run_local(processes: int, devices: int, out: str, trainer_args, timeout: flo
         p.kill()
         p.wait()
   codes = [p.returncode for p in procs]
+  if timed_out:
+    print(f"[launch.tpu] local processes stopped after {timeout:g} s; logs in {logs}", file=sys.stderr)
+    return 1
   if any(codes):
     print(f"[launch.tpu] local processes exited with {codes}; logs in {logs}", file=sys.stderr)
     return 1
@@ -302,13 +309,11 @@ def run_local(processes: int, devices: int, out: str, trainer_args, timeout: flo
 # ----------------------------------------------------------------------------- worker
 
 
-def worker(coordinator: str | None, num_processes: int | None, process_id: int | None, trainer_args) -> int:
-  """One process of the job: joins jax.distributed, then runs the trainer."""
+def worker(trainer_args) -> int:
+  """One TPU VM worker of the job: joins jax.distributed (the TPU environment names the
+  coordinator and this process), then runs the trainer."""
   import jax
-  if coordinator:
-    jax.distributed.initialize(coordinator, num_processes, process_id)
-  else:  # a TPU VM worker: the TPU environment names the coordinator and this process
-    jax.distributed.initialize()
+  jax.distributed.initialize()
   from relight import train
   return train.main(list(trainer_args))
 
@@ -344,15 +349,14 @@ def main(argv=None) -> int:
   p.add_argument("--runtime-version", default="")
   p.add_argument("--poll-seconds", type=int, default=60, help="--run: seconds between state polls")
   p.add_argument("--out", help="run folder (--local)")
+  p.add_argument("--timeout", type=float, default=None,
+                 help="--local --run: stop the processes after this many seconds (exit 1)")
   mode = p.add_mutually_exclusive_group()
   mode.add_argument("--dry-run", action="store_true", help="print the commands (the default)")
   mode.add_argument("--run", action="store_true", help="execute them")
-  p.add_argument("--coordinator", help=argparse.SUPPRESS)
-  p.add_argument("--num-processes", type=int, help=argparse.SUPPRESS)
-  p.add_argument("--process-id", type=int, help=argparse.SUPPRESS)
   a = p.parse_args(own)
   if a.worker:
-    return worker(a.coordinator, a.num_processes, a.process_id, trainer_args)
+    return worker(trainer_args)
   if a.local:
     return _main_local(p, a, trainer_args)
   return _main_slice(p, a, trainer_args)
@@ -366,7 +370,7 @@ def _main_local(p, a, trainer_args) -> int:
     for env, argv in local_commands(n, m, a.out, trainer_args, port=0):
       print(" ".join(f"{k}={v}" for k, v in env.items()), shlex.join(argv))
     return 0
-  return run_local(n, m, a.out, trainer_args)
+  return run_local(n, m, a.out, trainer_args, timeout=a.timeout)
 
 
 def _main_slice(p, a, trainer_args) -> int:

@@ -14,7 +14,7 @@
     Writes an inference checkpoint (EMA weights of both models + record) from a
     training run: what the README demo ships (a few MB).
   python -m relight.cli size [--config paper|tiny] [--target v5p:4x4x4 | --devices 8] [--fsdp 1]
-      [--frames N] [--remat] --out REPORT.json
+      [--frames N] [--remat] [--unet-fields JSON] --out REPORT.json
     Paper-size sizing (see relight.sizing): the TPU compiler's figures for a TPU slice, or
     the CPU compiler's for a simulated CPU mesh.
 
@@ -330,6 +330,17 @@ def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=
 # ----------------------------------------------------------------------------- main
 
 
+def _json_object(text: str) -> dict:
+  """argparse type: a JSON object (argparse puts the flag's name before our message)."""
+  try:
+    value = json.loads(text)
+  except ValueError as err:
+    raise argparse.ArgumentTypeError(f"not JSON ({err}): {text!r}") from None
+  if not isinstance(value, dict):
+    raise argparse.ArgumentTypeError(f"not a JSON object: {text!r}")
+  return value
+
+
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(prog="python -m relight.cli", description=__doc__.split("\n\n")[0])
   sub = parser.add_subparsers(dest="command", required=True)
@@ -364,6 +375,9 @@ def main(argv=None) -> int:
                  help="TPU topology (v5p:4x4x4, v5e:8x8) or accelerator type (v5p-128): compile with "
                       "the TPU compiler for that slice (needs libtpu: requirements/tpu.txt)")
   s.add_argument("--devices", type=int_at_least(1), default=8, help="simulated CPU devices (without --target)")
+  s.add_argument("--unet-fields", type=_json_object, default=None,
+                 help='UNetConfig fields replacing the preset\'s, as JSON (a run record\'s "unet_config" or a '
+                      'few fields: \'{"channels": [64, 128]}\')')
   s.add_argument("--fsdp", type=int_at_least(1), default=1)
   s.add_argument("--frames", type=int_at_least(2), default=None)
   s.add_argument("--image-size", type=int_at_least(8), default=None)
@@ -386,15 +400,23 @@ def _run(args) -> None:
   else:
     from relight import sizing
     check_output_file(args.out)  # before minutes of compiling
-    if args.target:  # a bad name or a missing compiler is said before the subprocess starts
+    # Bad fields, a bad slice name or a missing compiler are said before the subprocess starts.
+    try:
+      sizing.unet_config(args.config, fields=args.unet_fields)
+    except (TypeError, ValueError) as err:  # gin appends "In call to configurable ..." lines
+      raise InputError("--unet-fields", str(err).splitlines()[0]) from None
+    if args.target:
       try:
         sizing.parse_target(args.target)
         sizing.require_libtpu()
       except (ValueError, RuntimeError) as err:
         raise InputError("--target", str(err)) from None
-    report = sizing.size_in_subprocess(config=args.config, devices=args.devices, fsdp=args.fsdp,
-                                       target=args.target, frames=args.frames, image_size=args.image_size,
-                                       per_device_batch=args.per_device_batch, remat=args.remat)
+    common = dict(config=args.config, fsdp=args.fsdp, frames=args.frames, image_size=args.image_size,
+                  per_device_batch=args.per_device_batch, remat=args.remat, unet_fields=args.unet_fields)
+    if args.target:  # abstract TPU devices: this process can compile for them as it is
+      report = sizing.size_step(target=args.target, **common)
+    else:  # a CPU mesh of --devices devices needs a fresh jax
+      report = sizing.size_in_subprocess(devices=args.devices, **common)
     atomic_write_text(args.out, json.dumps(report, indent=1))
     print(sizing.summary(report))
 

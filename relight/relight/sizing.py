@@ -77,9 +77,20 @@ def _bytes(mem, name):
   return int(getattr(mem, name, 0) or 0)
 
 
-def unet_config(config: str = "paper", *, remat: bool = False, platform: str | None = None):
-  """The UNet config sized, with the attention kernel a run on `platform` executes."""
+def unet_config(config: str = "paper", *, remat: bool = False, platform: str | None = None,
+                fields: dict | None = None):
+  """The UNet config sized, with the attention kernel a run on `platform` executes.
+
+  fields: UNetConfig fields replacing the preset's (a run record's "unet_config", or a
+  few of them): sizes another model at the preset's image size and frames.
+  """
   cfg = unet_lib.UNetConfig.paper() if config == "paper" else unet_lib.UNetConfig()
+  if fields:
+    known = {f.name for f in dataclasses.fields(cfg)}
+    unknown = sorted(set(fields) - known)
+    if unknown:
+      raise ValueError(f"unknown UNetConfig fields {unknown} (fields: {', '.join(sorted(known))})")
+    cfg = dataclasses.replace(cfg, **{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
   if remat:
     cfg = dataclasses.replace(cfg, remat=True)
   if cfg.attention_impl is None:  # the model would pick by the host's backend, not the target's
@@ -91,19 +102,20 @@ def unet_config(config: str = "paper", *, remat: bool = False, platform: str | N
 
 def unet_train_step(*, config: str = "paper", fsdp: int = 1, frames: int | None = None,
                     image_size: int | None = None, per_device_batch: int = 1, remat: bool = False,
-                    devices=None, compute_dtype: str | None = None):
+                    devices=None, compute_dtype: str | None = None, unet_fields: dict | None = None):
   """(jitted sharded denoiser step, abstract args, facts, (mesh, state shardings)).
 
   devices: the mesh's devices (default: all of this process's); abstract TPU
     devices (`target_devices`) compile for that slice.
   remat: recompute each UNet block's activations in the backward pass (UNetConfig.remat).
+  unet_fields: UNetConfig fields replacing the preset's (`unet_config`).
   """
   preset = dict(PAPER if config == "paper" else TINY)
   frames = frames or preset["frames"]
   image_size = image_size or preset["image_size"]
   mesh = mesh_lib.make_mesh(None, fsdp, devices=devices)
   platform = mesh.devices.flat[0].platform
-  unet_cfg = unet_config(config, remat=remat, platform=platform)
+  unet_cfg = unet_config(config, remat=remat, platform=platform, fields=unet_fields)
   vae_cfg = vae_lib.VAEConfig.paper() if config == "paper" else vae_lib.VAEConfig()
   latent = image_size // vae_cfg.downsampling
   batch = per_device_batch * mesh_lib.batch_parallelism(mesh)
@@ -143,13 +155,13 @@ def unet_train_step(*, config: str = "paper", fsdp: int = 1, frames: int | None 
 
 def size_step(*, config: str = "paper", fsdp: int = 1, frames: int | None = None,
               image_size: int | None = None, per_device_batch: int = 1, remat: bool = False,
-              compile: bool = True, target: str | None = None) -> dict:
+              compile: bool = True, target: str | None = None, unet_fields: dict | None = None) -> dict:
   """Sizing report of the denoiser train step on a TPU `target`, or this process's devices."""
   tpu = parse_target(target) if target else None
   devices = target_devices(tpu) if tpu else None
   step, args, report, (mesh, _) = unet_train_step(config=config, fsdp=fsdp, frames=frames,
                                                   image_size=image_size, per_device_batch=per_device_batch,
-                                                  remat=remat, devices=devices)
+                                                  remat=remat, devices=devices, unet_fields=unet_fields)
   if tpu:
     report.update(target=tpu.topology, accelerator_type=tpu.accelerator_type, chips=tpu.chips,
                   hosts=tpu.hosts)
@@ -235,12 +247,15 @@ def summary(report: dict) -> str:
 
 
 def size_in_subprocess(*, devices: int = 8, timeout: float = 7200, **kwargs) -> dict:
-  """size_step in a fresh process: `devices` simulated CPU devices, or kwargs' TPU `target`."""
+  """size_step in a fresh process: `devices` simulated CPU devices (fixed when jax starts),
+  or kwargs' TPU `target` (relight.cli compiles for a target in its own process)."""
   env = dict(os.environ, JAX_NUM_CPU_DEVICES=str(devices), JAX_PLATFORMS="cpu")
   argv = [sys.executable, "-m", "relight.sizing", "--json"]
   for k, v in kwargs.items():
     if isinstance(v, bool):  # store_true flags
       argv += [f"--{k.replace('_', '-')}"] if v else []
+    elif isinstance(v, dict):
+      argv += [f"--{k.replace('_', '-')}", json.dumps(v)]
     elif v is not None:
       argv += [f"--{k.replace('_', '-')}", str(v)]
   proc = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=timeout)
@@ -258,10 +273,13 @@ def main(argv=None):
   p.add_argument("--image-size", type=int, default=None)
   p.add_argument("--per-device-batch", type=int, default=1)
   p.add_argument("--remat", action="store_true", help="recompute block activations in the backward pass")
+  p.add_argument("--unet-fields", type=json.loads, default=None,
+                 help='UNetConfig fields replacing the preset\'s, as JSON: \'{"channels": [16]}\'')
   p.add_argument("--json", action="store_true", help="print the report as one JSON line")
   a = p.parse_args(argv)
   report = size_step(config=a.config, fsdp=a.fsdp, frames=a.frames, image_size=a.image_size,
-                     per_device_batch=a.per_device_batch, remat=a.remat, target=a.target)
+                     per_device_batch=a.per_device_batch, remat=a.remat, target=a.target,
+                     unet_fields=a.unet_fields)
   print(json.dumps(report) if a.json else summary(report))
 
 

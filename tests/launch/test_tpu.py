@@ -1,16 +1,14 @@
-"""launch.tpu: the dry-run command set of a TPU slice (no cloud here), its errors, and a
-real local 2-process x 4-device mesh training the real tiny model, equal to one device."""
+"""launch.tpu: the dry-run command set of a TPU slice (no cloud here), its errors, --run
+against a gcloud stand-in (preemption), the local mesh's commands (its real 2 x 4 run is
+tests/relight/test_multihost.py), and pod_sizing reading TPU reports."""
 import json
 import shlex
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 
-import relight_tiny
 from launch import tpu
-from state_compare import assert_same_state
 
 TPU_REPORT = {  # what relight.cli size --target v5p:2x2x1 --fsdp 2 writes (the fields read)
     "target": "v5p:2x2x1", "chips": 4, "devices": 4, "mesh": {"data": 2, "fsdp": 2}, "per_device_batch": 2,
@@ -88,45 +86,12 @@ def test_bad_topology_and_missing_flags_are_errors():
 
 
 def test_local_commands_name_every_process():
+  # The trainer's own multi-host flags (the local 2 x 4 run itself: tests/relight/test_multihost.py).
   out = tpu.local_commands(2, 4, "RUN", ["--gin_configs", "x.gin"], 1234)
   assert [env for env, _ in out] == [{"JAX_PLATFORMS": "cpu", "JAX_NUM_CPU_DEVICES": "4"}] * 2
   for i, (_, argv) in enumerate(out):
-    assert argv[1:] == ["-m", "launch.tpu", "--worker", "--coordinator", "127.0.0.1:1234", "--num-processes",
-                        "2", "--process-id", str(i), "--", "--gin_configs", "x.gin", "--out", "RUN"]
-
-
-# ----------------------------------------------------------------------------- real local mesh
-
-RUN = ["--gin_configs", "gin_configs/relight/tiny_cpu.gin", "--gin_bindings",
-       "train.vae_stage = {'steps': 1, 'lr': 2e-3, 'frames': 2}",
-       "train.stages = [{'frames': 2, 'steps': 2, 'lr': 1e-3}]",
-       "train.batch_size = 8", "train.checkpoint_every = 100", "train.progress = False"]
-
-
-def launch_local(layout, out, dataset):
-  args = RUN + [f"train.dataset = {str(dataset)!r}"]
-  proc = subprocess.run([sys.executable, "-m", "launch.tpu", "--local", layout, "--out", str(out), "--run",
-                         "--", *args], capture_output=True, text=True, timeout=1500, cwd=tpu.REPO)
-  logs = "".join(p.read_text()[-3000:] for p in sorted((out / "launch").glob("*.log")))
-  assert proc.returncode == 0, proc.stderr + logs
-  return json.loads((out / "run.json").read_text())
-
-
-@pytest.mark.slow  # 3 processes compile the real tiny model's VAE and denoiser steps (minutes)
-@pytest.mark.multiprocess
-def test_local_2x4_mesh_trains_the_real_model_like_one_device(tmp_path):
-  dataset = relight_tiny.write_toy_dataset(tmp_path / "ds", num_scenes=3, num_train=5, size=32)
-  one = launch_local("1x1", tmp_path / "one", dataset)
-  multi = launch_local("2x4", tmp_path / "multi", dataset)
-  assert one["mesh"] == {"data": 1, "fsdp": 1} and multi["mesh"] == {"data": 8, "fsdp": 1}
-  assert one["step"] == multi["step"] == 3
-  losses = lambda run: relight_tiny.read_losses(tmp_path / run)
-  assert [s for s, _ in losses("multi")] == [1, 2, 3]
-  np.testing.assert_allclose([l for _, l in losses("multi")], [l for _, l in losses("one")], rtol=2e-5)
-  ref, _ = relight_tiny.final_params(tmp_path / "one")
-  got, _ = relight_tiny.final_params(tmp_path / "multi", like=ref)
-  assert int(got["step"]) == 3
-  assert_same_state(got, ref, lr=2e-3)  # the largest lr of the run (the VAE step's)
+    assert argv[1:] == ["-m", "relight.train", "--coordinator", "127.0.0.1:1234", "--num_processes", "2",
+                        "--process_id", str(i), "--gin_configs", "x.gin", "--out", "RUN"]
 
 
 # ----------------------------------------------------------------------------- pod_sizing

@@ -1,9 +1,8 @@
 """2 processes x 4 CPU devices (jax.distributed on 127.0.0.1) train the same
 run as 1 device: same losses and parameters, each host loading its own rows.
-The real UNet and VAE at a tiny size, through the train CLI."""
+The real UNet and VAE at a tiny size, through the train CLI, started by the
+launcher's local mesh (python -m launch.tpu --local 2x4 --run)."""
 import json
-import os
-import socket
 import subprocess
 import sys
 
@@ -15,12 +14,6 @@ import relight_tiny
 from relight import train
 
 relight_tiny.share_compiled_programs()
-
-
-def free_port() -> int:
-  with socket.socket() as s:
-    s.bind(("127.0.0.1", 0))
-    return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -39,19 +32,13 @@ STEPS = RUN["vae_stage"]["steps"] + RUN["stages"][0]["steps"]
 def test_two_processes_match_one_device(dataset, tmp_path):
   ref = train.train(tmp_path / "one", dataset=dataset, num_devices=1, **RUN)
   out = tmp_path / "multi"
-  port = free_port()
-  env = dict(os.environ, JAX_NUM_CPU_DEVICES="4")
-  procs = [subprocess.Popen(
-      [sys.executable, "-m", "relight.train", "--out", str(out),
-       "--coordinator", f"127.0.0.1:{port}", "--num_processes", "2", "--process_id", str(i),
-       "--gin_bindings", *relight_tiny.gin_bindings(dataset, stages=RUN["stages"])],
-      env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
-  errs = []
-  for p in procs:
-    _, err = p.communicate(timeout=400)
-    errs.append(err)
-  for p, err in zip(procs, errs):
-    assert p.returncode == 0, err[-3000:]
+  # Started as a user starts it: the launcher's local mesh (2 trainer processes, 4 devices each).
+  proc = subprocess.run([sys.executable, "-m", "launch.tpu", "--local", "2x4", "--out", str(out), "--run",
+                         "--timeout", "400", "--",
+                         "--gin_bindings", *relight_tiny.gin_bindings(dataset, stages=RUN["stages"])],
+                        capture_output=True, text=True, timeout=500)
+  logs = "".join(p.read_text()[-3000:] for p in sorted((out / "launch").glob("*.log")))
+  assert proc.returncode == 0, proc.stderr + logs
   assert json.loads((out / "run.json").read_text())["mesh"] == {"data": 8, "fsdp": 1}  # one mesh over both hosts' 8 devices
   np.testing.assert_allclose(relight_tiny.read_losses(out), relight_tiny.read_losses(tmp_path / "one"),
                              rtol=2e-5)

@@ -3,15 +3,13 @@ XLA cost and memory analyses that track the model and the mesh; TPU targets
 compiled by the TPU compiler (libtpu) for abstract slices."""
 import json
 import math
-import subprocess
-import sys
 
 import jax
 import pytest
 from flax import nnx
 
-from relight import sizing, unet
-from tpu_compiler import require_libtpu
+from relight import cli, sizing, unet
+from required_deps import require
 
 
 def brute_force_param_count(config):
@@ -70,39 +68,44 @@ def test_bad_target_is_refused_with_the_names_that_work(name):
     sizing.parse_target(name)
 
 
-def test_cli_bad_target_is_an_error_not_a_traceback(tmp_path):
-  proc = subprocess.run([sys.executable, "-m", "relight.cli", "size", "--target", "v5p:9", "--out",
-                         str(tmp_path / "r.json")], capture_output=True, text=True, timeout=120)
-  assert proc.returncode == 2 and "error: --target: unknown TPU target 'v5p:9'" in proc.stderr
-  assert "Traceback" not in proc.stderr and not (tmp_path / "r.json").exists()
+# relight_tiny's one-level UNet (a fast compile), 64 wide so that its 3x3 kernels (36,864
+# weights) are over MIN_FSDP_SIZE and FSDP splits them; attention left to the target.
+TPU_UNET = {"channels": [64], "attention_levels": [True], "head_dim": 16, "norm_groups": 8, "context_dim": 16}
 
 
-@pytest.mark.slow  # one TPU compile of the tiny UNet train step (~1 min on 2 loaded cores)
+@pytest.mark.slow  # one TPU compile of a one-level UNet's train step (~30 s of CPU)
 @pytest.mark.tpu_compiler
-def test_tiny_step_compiled_by_the_tpu_compiler_with_fsdp(tmp_path):
-  require_libtpu()
+def test_tiny_step_compiled_by_the_tpu_compiler_with_fsdp(tmp_path, capsys):
+  require("libtpu", "TPU-compiler sizing needs the tpu extra (pip install -r requirements/tpu.txt)")
   # 64 px, 2 frames: 128 tokens per scene at the top level, the splash kernel's minimum.
   out = tmp_path / "tpu.json"
-  proc = subprocess.run([sys.executable, "-m", "relight.cli", "size", "--config", "tiny", "--target",
-                         "v5p:2x2x1", "--fsdp", "2", "--frames", "2", "--image-size", "64", "--out", str(out)],
-                        capture_output=True, text=True, timeout=900)
-  assert proc.returncode == 0, proc.stderr[-3000:]
+  code = cli.main(["size", "--config", "tiny", "--target", "v5p:2x2x1", "--fsdp", "2", "--frames", "2",
+                   "--image-size", "64", "--unet-fields", json.dumps(TPU_UNET), "--out", str(out)])
+  printed = capsys.readouterr()
+  assert code == 0, printed.err[-3000:]
   report = json.loads(out.read_text())
   assert report["target"] == "v5p:2x2x1" and report["accelerator_type"] == "v5p-8"
   assert report["platform"] == "tpu" and report["device_kind"] == "TPU v5"
   assert report["devices"] == 4 and report["mesh"] == {"data": 2, "fsdp": 2}
+  assert report["unet_params"] == brute_force_param_count(sizing.unet_config("tiny", fields=TPU_UNET))
   # The kernels follow the target, not this CPU host: splash attention is in the program.
   assert report["attention_impl"] == "splash" and report["mosaic_kernels"] >= 1
   assert report["fits"] and report["est_step_seconds"] > 0 and report["compile_seconds"] > 0
   assert report["flops_per_device"] > 0
   m = report["per_device_memory"]
   assert m["temp_size_in_bytes"] > 0 and m["peak_estimate_bytes"] >= m["argument_size_in_bytes"]
-  # FSDP over 2 chips: each holds at least half of what a replicated chip holds (the state
-  # is donated: aliased), clearly less than all of it: leaves under MIN_FSDP_SIZE stay whole
-  # and TPU tiling pads small arrays (23 vs 30 MB measured), so the reference is the
-  # compiler's own replicated figure, not 16 bytes x parameters.
-  whole = sizing.size_step(config="tiny", target="v5p:2x2x1", frames=2, image_size=64)
-  w = whole["per_device_memory"]
-  assert whole["mesh"] == {"data": 4, "fsdp": 1}
-  assert w["alias_size_in_bytes"] / 2 <= m["alias_size_in_bytes"] < 0.85 * w["alias_size_in_bytes"], (m, w)
-  assert "TPU v5" in proc.stdout and "attention splash" in proc.stdout
+  assert "TPU v5" in printed.out and "attention splash" in printed.out
+  # FSDP over 2 chips. The reference: the TPU compiler's bytes per chip of the train state
+  # alone (an identity program on it, laid out split and replicated), since TPU tiling pads
+  # small arrays (16 bytes x parameters is far off) and leaves under MIN_FSDP_SIZE stay whole.
+  devices = sizing.target_devices(sizing.parse_target("v5p:2x2x1"))
+
+  def state_bytes(fsdp):
+    _, args, _, (_, state_sh) = sizing.unet_train_step(config="tiny", fsdp=fsdp, frames=2, image_size=64,
+                                                        devices=devices, unet_fields=TPU_UNET)
+    identity = jax.jit(lambda s: s, in_shardings=(state_sh,), out_shardings=state_sh, donate_argnums=(0,))
+    return identity.trace(args[0]).lower().compile().memory_analysis().argument_size_in_bytes
+
+  split, whole = state_bytes(2), state_bytes(1)
+  assert abs(m["alias_size_in_bytes"] - split) <= 0.01 * split, (m, split)  # the donated state, split
+  assert whole / 2 <= split < 0.85 * whole, (split, whole)

@@ -69,9 +69,14 @@ def test_fsdp_matches_one_device(dataset, one_device_run, tmp_path):
     r = train.train(tmp_path / "fsdp", dataset=dataset, num_devices=8, fsdp=4, **RUN)
   finally:
     m.MIN_FSDP_SIZE = old
-  kernel = r["state"]["unet"]["params"]["conv_in"]["kernel"]
+  unet = r["state"]["unet"]
+  kernel = unet["params"]["conv_in"]["kernel"]
   assert "fsdp" in tuple(kernel.sharding.spec)
   assert kernel.addressable_shards[0].data.size == kernel.size // 4
+  adam = unet["opt"][-1]  # train.optimizer: (clip, adam); its moments and the EMA split alike
+  for moment in (adam["mu"] if isinstance(adam, dict) else adam.mu, adam["nu"] if isinstance(adam, dict) else adam.nu,
+                 unet["ema"]):
+    assert moment["conv_in"]["kernel"].sharding.spec == kernel.sharding.spec
   trained_alike(r["state"], r1["state"])
 
 
