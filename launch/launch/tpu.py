@@ -23,7 +23,7 @@ global batch is per-chip scenes x chips. Without a report, --per-chip-batch and 
 
 Local mesh (n processes x m CPU devices on 127.0.0.1, for real; what the tests run):
 
-  python -m launch.tpu --local 2x4 --out RUN -- --gin_configs gin_configs/relight/tiny_cpu.gin ...
+  python -m launch.tpu --local 2x4 --out RUN --run -- --gin_configs gin_configs/relight/tiny_cpu.gin ...
 
 Arguments after `--` go to `python -m relight.train` (the launcher adds --out, and the
 batch/fsdp bindings on a slice).
@@ -273,9 +273,14 @@ def local_commands(processes: int, devices: int, out: str, trainer_args, port: i
                  *trainer_args, "--out", str(out)]) for i in range(processes)]
 
 
+def local_logs(out) -> Path:
+  return Path(out).with_name(Path(out).name + ".launch")
+
+
 def run_local(processes: int, devices: int, out: str, trainer_args, timeout: float | None = None) -> int:
-  """Runs the processes to the end; their output in OUT/launch/process_<i>.log."""
-  logs = Path(out) / "launch"
+  """Runs the processes to the end; their output in OUT.launch/process_<i>.log (beside the
+  run folder: the trainer claims OUT and refuses one that holds other files)."""
+  logs = local_logs(out)
   logs.mkdir(parents=True, exist_ok=True)
   procs = []
   for i, (env, argv) in enumerate(local_commands(processes, devices, out, trainer_args, free_port())):

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 
 from relight import conditioning
+from relight import raymap as raymap_lib
 from relight import vae as vae_lib
 
 BATCH_KEYS = ("target_latents", "cond_latents", "raymaps", "reference_map")
@@ -51,10 +52,10 @@ def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, reference_weight=0.
     x0 = x0 - batch["cond_latents"].astype(jnp.float32)
   b, n = x0.shape[:2]
   k_t, k_eps, k_drop = jax.random.split(rng, 3)
-  k_t, k_max = jax.random.split(k_t)
   t = 1.0 - jax.random.uniform(k_t, (b,))  # (0, 1]: never the noise-free end
-  if max_noise_fraction:
-    t = jnp.where(jax.random.bernoulli(k_max, max_noise_fraction, (b,)), 1.0, t)
+  if max_noise_fraction:  # its own key, so runs without it draw what they always drew
+    at_max = jax.random.bernoulli(jax.random.fold_in(k_t, 1), max_noise_fraction, (b,))
+    t = jnp.where(at_max, 1.0, t)
   eps = jax.random.normal(k_eps, x0.shape)
   drop = jax.random.bernoulli(k_drop, drop_prob, (b,))
   alpha, sigma = schedule.alpha_sigma(t, num_views=n)
@@ -64,7 +65,7 @@ def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, reference_weight=0.
               schedule.noise_level(t, n), drop_reference=drop, compute_dtype=compute_dtype)
   target = schedule.target(x0, eps, alpha, sigma)
   per_view = jnp.mean(jnp.square(pred - target), axis=(2, 3, 4))  # [B, N]
-  is_ref = batch["reference_map"].reshape(b, n, -1).mean(-1) > 0.5
+  is_ref = raymap_lib.reference_views(batch["reference_map"])
   weights = jnp.where(is_ref, reference_weight, 1.0)
   loss = jnp.sum(per_view * weights) / jnp.maximum(jnp.sum(weights), 1e-8)
   mean_over = lambda m: jnp.sum(per_view * m) / jnp.maximum(jnp.sum(m), 1.0)

@@ -10,6 +10,9 @@ of the target's devices, and reads XLA's analyses of the compiled program:
   memory_analysis() -> per-device bytes: arguments (params, optimizer state,
                        EMA, batch), outputs, temporaries (activations), aliasing
                        (donated state)
+Configs: "paper" is gin_configs/relight/paper.gin as the trainer reads it
+(train.configs_from_gin), "tiny" the code's defaults; --remat is the flag's, and
+--unet-fields replaces UNetConfig fields.
 Targets:
   --target v5p:4x4x4 (any TPU topology name, or an accelerator type such as
     v5p-128 / v5litepod-64 / v6e-64): the abstract devices of
@@ -34,6 +37,7 @@ import re
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -47,8 +51,16 @@ from relight import unet as unet_lib
 from relight import vae as vae_lib
 from relight.topology import Target, parse_target  # noqa: F401  (sizing's names for them)
 
-PAPER = {"image_size": 512, "frames": 64, "compute_dtype": "bfloat16"}
-TINY = {"image_size": 32, "frames": 4, "compute_dtype": "float32"}
+PAPER_GIN = train_lib.GIN_DIR / "paper.gin"  # the paper's settings: the one place they are written
+TINY = {"image_size": 32, "frames": 4, "compute_dtype": "float32"}  # UNetConfig / VAEConfig defaults
+
+
+def _configs(config: str) -> dict:
+  """{"unet", "vae", "image_size", "frames", "compute_dtype"} of the named config:
+  "paper" is gin_configs/relight/paper.gin as the trainer reads it, "tiny" the code defaults."""
+  if config == "paper":
+    return train_lib.configs_from_gin(PAPER_GIN)
+  return dict(TINY, unet=unet_lib.UNetConfig(), vae=vae_lib.VAEConfig())
 
 
 def require_libtpu() -> None:
@@ -78,23 +90,25 @@ def _bytes(mem, name):
 
 
 def unet_config(config: str = "paper", *, remat: bool = False, platform: str | None = None,
-                fields: dict | None = None):
+                fields: dict | None = None, preset: dict | None = None):
   """The UNet config sized, with the attention kernel a run on `platform` executes.
 
+  preset: `_configs(config)` when the caller has read it already.
   fields: UNetConfig fields replacing the preset's (a run record's "unet_config", or a
   few of them): sizes another model at the preset's image size and frames.
   """
-  cfg = unet_lib.UNetConfig.paper() if config == "paper" else unet_lib.UNetConfig()
+  preset = preset or _configs(config)
+  cfg = preset["unet"]
   if fields:
     known = {f.name for f in dataclasses.fields(cfg)}
     unknown = sorted(set(fields) - known)
     if unknown:
       raise ValueError(f"unknown UNetConfig fields {unknown} (fields: {', '.join(sorted(known))})")
     cfg = dataclasses.replace(cfg, **{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
-  if remat:
-    cfg = dataclasses.replace(cfg, remat=True)
+  # The flag, not the gin file, decides remat: the report shows what it saves.
+  cfg = dataclasses.replace(cfg, remat=remat)
   if cfg.attention_impl is None:  # the model would pick by the host's backend, not the target's
-    dtype = (PAPER if config == "paper" else TINY)["compute_dtype"]
+    dtype = preset["compute_dtype"]
     impl = attn_lib.select_implementation(jnp.dtype(dtype), cfg.head_dim, backend=platform)
     cfg = dataclasses.replace(cfg, attention_impl=impl)
   return cfg
@@ -105,18 +119,19 @@ def unet_train_step(*, config: str = "paper", fsdp: int = 1, frames: int | None 
                     devices=None, compute_dtype: str | None = None, unet_fields: dict | None = None):
   """(jitted sharded denoiser step, abstract args, facts, (mesh, state shardings)).
 
+  config: "paper" (gin_configs/relight/paper.gin) or "tiny" (the code's defaults).
   devices: the mesh's devices (default: all of this process's); abstract TPU
     devices (`target_devices`) compile for that slice.
   remat: recompute each UNet block's activations in the backward pass (UNetConfig.remat).
   unet_fields: UNetConfig fields replacing the preset's (`unet_config`).
   """
-  preset = dict(PAPER if config == "paper" else TINY)
+  preset = _configs(config)
   frames = frames or preset["frames"]
   image_size = image_size or preset["image_size"]
   mesh = mesh_lib.make_mesh(None, fsdp, devices=devices)
   platform = mesh.devices.flat[0].platform
-  unet_cfg = unet_config(config, remat=remat, platform=platform, fields=unet_fields)
-  vae_cfg = vae_lib.VAEConfig.paper() if config == "paper" else vae_lib.VAEConfig()
+  unet_cfg = unet_config(config, remat=remat, platform=platform, fields=unet_fields, preset=preset)
+  vae_cfg = preset["vae"]
   latent = image_size // vae_cfg.downsampling
   batch = per_device_batch * mesh_lib.batch_parallelism(mesh)
   dtype = jnp.dtype(compute_dtype or preset["compute_dtype"])
@@ -221,6 +236,15 @@ def _oom_figures(message: str) -> dict:
     return {}
   to_bytes = lambda x, u: int(float(x) * units[u.lower()])
   return {"needed_bytes": to_bytes(m[1], m[2]), "hbm_bytes": to_bytes(m[3], m[4])}
+
+
+def is_report(path) -> bool:
+  """Whether `path` holds a sizing report (size_step's JSON): one the size CLI may replace."""
+  try:
+    report = json.loads(Path(path).read_text())
+  except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+    return False
+  return isinstance(report, dict) and {"config", "unet_params", "unet_config", "mesh"} <= set(report)
 
 
 def summary(report: dict) -> str:

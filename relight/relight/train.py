@@ -20,8 +20,9 @@ and the latent scale. SIGTERM (eval.stop) writes a checkpoint and exits 0; after
 the next start resumes from the latest complete checkpoint and continues
 identically. Restoring re-lays arrays out on the current mesh (8 -> 4 devices).
 
-Run outputs (OUT/): config.gin (resolved gin config), loss.csv, loss.png,
-checkpoints/, run.json.
+Run outputs (OUT/): relight_run.json (written first: the folder is a run of this trainer),
+config.gin (resolved gin config), loss.csv, loss.png, checkpoints/, run.json. An existing OUT
+that is not a run (a folder of other files) is refused before anything is written.
 """
 from __future__ import annotations
 
@@ -41,6 +42,8 @@ import numpy as np
 import optax
 from flax import nnx
 
+from eval.atomic import check_output_dir, claim_output_dir
+from eval.errors import InputError
 from eval.stop import StopFlag
 from relight import checkpoint as ckpt_lib
 from relight import conditioning
@@ -51,6 +54,8 @@ from relight import mesh as mesh_lib
 from relight import schedule as schedule_lib
 from relight import unet as unet_lib
 from relight import vae as vae_lib
+
+RUN_MARKERS = ("relight_run.json", "loss.csv")  # written first; loss.csv: runs from before relight_run.json
 
 # ----------------------------------------------------------------------------- config
 
@@ -433,7 +438,7 @@ class _Run:
   init_from: Path | None = None  # the run a new run fine-tunes (train's init_from)
 
 
-@gin.configurable(denylist=["out"])
+@gin.configurable(denylist=["out", "overwrite"])
 def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, batch_size: int = 8,
           image_size: int = 32, seed: int = 0, ema_decay: float = 0.999, clip_norm: float = 1.0,
           kl_weight: float = 1e-6, vae_lpips_weight: float = 0.0, vae_lpips_net: str = "alex",
@@ -445,7 +450,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
           residual_latents: bool = False, max_noise_fraction: float = 0.0,
           pixel_loss_weight: float = 0.0, pixel_residual: bool = False, init_from=None,
           heldout=None, heldout_every: int = 0,
-          heldout_frames: int = 4, heldout_scenes: int = 8, heldout_sampler_steps: int = 1) -> dict:
+          heldout_frames: int = 4, heldout_scenes: int = 8, heldout_sampler_steps: int = 1,
+          overwrite: bool = False) -> dict:
   """Trains (or resumes) a run in `out`; returns {"step", "stage", "loss", ...}.
 
   dataset: a dataset folder (manifest.json), a scene folder, or a list of them.
@@ -456,6 +462,7 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
   vae_lpips_weight: weight of an LPIPS term (eval's, net `vae_lpips_net`) in the
     VAE stage, next to L1 + KL; 0 leaves it out. Images must be >= 16 px (alex) or 32 px (vgg).
   stop_at_step: stop (with a checkpoint) after this global step; for tests/benches.
+  overwrite: write into an existing `out` that is not a run of this trainer (refused otherwise).
   color_transfer_inputs: condition on the input images colour-transferred to the reference
     (relight.data.color_transferred; the CLI does the same for a model trained so, from its
     record), so the network learns the shading rather than the global colour.
@@ -489,7 +496,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
                latent_scale_batches=latent_scale_batches, progress=progress, stop_at_step=stop_at_step,
                decoder_stage=decoder_stage, color_transfer_inputs=color_transfer_inputs,
                residual_latents=residual_latents, max_noise_fraction=max_noise_fraction,
-               pixel_loss_weight=pixel_loss_weight, pixel_residual=pixel_residual, init_from=init_from)
+               pixel_loss_weight=pixel_loss_weight, pixel_residual=pixel_residual, init_from=init_from,
+               overwrite=overwrite)
   state, record, start = _resume(run)
   out, mesh = run.out, run.mesh
   stop = StopFlag()
@@ -529,7 +537,7 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
            checkpoint_every, max_to_keep, async_checkpoints, unet_config, vae_config,
            latent_scale_batches, progress, stop_at_step, decoder_stage, color_transfer_inputs,
            residual_latents, max_noise_fraction=0.0, pixel_loss_weight=0.0, pixel_residual=False,
-           init_from=None) -> _Run:
+           init_from=None, overwrite=False) -> _Run:
   """Checks the arguments and reads the dataset (before anything is written), then makes
   the run folder, mesh, data iterator, models, initial state, step functions and
   checkpointer. Arguments: train's."""
@@ -545,30 +553,40 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
   if vae_lpips_weight and vae_stage.steps:
     min_side = {"alex": 16, "vgg": 32}.get(vae_lpips_net)
     if min_side is None:
-      raise ValueError(f"train.vae_lpips_net must be 'alex' or 'vgg', got {vae_lpips_net!r}")
+      raise InputError("train.vae_lpips_net", f"must be 'alex' or 'vgg', got {vae_lpips_net!r}")
     if image_size < min_side:
-      raise ValueError(f"train.vae_lpips_weight needs image_size >= {min_side} for LPIPS-{vae_lpips_net}, "
-                       f"got {image_size}")
+      raise InputError("train.vae_lpips_weight", f"needs train.image_size >= {min_side} for "
+                                                 f"LPIPS-{vae_lpips_net}, got {image_size}")
     from eval import lpips as lpips_lib
     lpips_params = jax.tree.map(jnp.asarray, lpips_lib.load_params(vae_lpips_net))
 
   if not 0.0 <= max_noise_fraction <= 1.0:
-    raise ValueError(f"train.max_noise_fraction must be in [0, 1], got {max_noise_fraction}")
+    raise InputError("train.max_noise_fraction", f"must be in [0, 1], got {max_noise_fraction}")
   if pixel_loss_weight < 0:
-    raise ValueError(f"train.pixel_loss_weight must be >= 0, got {pixel_loss_weight}")
+    raise InputError("train.pixel_loss_weight", f"must be >= 0, got {pixel_loss_weight}")
   if pixel_residual and not residual_latents:
-    raise ValueError("train.pixel_residual needs train.residual_latents = True")
+    raise InputError("train.pixel_residual", "needs train.residual_latents = True")
   if init_from is not None and vae_stage.steps:
-    raise ValueError("train.init_from fine-tunes a trained run: give it no VAE stage (vae_stage steps 0)")
+    raise InputError("train.init_from", "fine-tunes a trained run: give it no VAE stage (vae_stage steps 0)")
   if init_from is not None and not (Path(init_from) / "checkpoints").is_dir():
-    raise FileNotFoundError(f"train.init_from: {init_from} is not a training run (no checkpoints/ folder)")
+    raise InputError(init_from, "train.init_from is not a training run (no checkpoints/ folder)")
   paths = dataset if isinstance(dataset, (list, tuple)) else [dataset]
   scene_paths = [p for d in paths for p in data_lib.dataset_scene_paths(d)]  # before writing anything
-  out.mkdir(parents=True, exist_ok=True)
+  data_lib.check_scenes(scene_paths)
   mesh = mesh_lib.make_mesh(num_devices, fsdp)
   if batch_size % mesh_lib.batch_parallelism(mesh):
-    raise ValueError(f"batch_size {batch_size} must be divisible by the mesh's batch parallelism "
-                     f"{mesh_lib.batch_parallelism(mesh)} ({dict(mesh.shape)})")
+    raise InputError("train.batch_size", f"{batch_size} must be divisible by the mesh's batch parallelism "
+                                         f"{mesh_lib.batch_parallelism(mesh)} ({dict(mesh.shape)})")
+  # New, empty, or a run of this trainer (resumed); never someone else's files. Every process
+  # checks before any writes (they all see the same folder then), process 0 marks it after.
+  check_output_dir(out, RUN_MARKERS, overwrite, overwrite_does="write into it")
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils  # noqa: PLC0415
+    multihost_utils.sync_global_devices("relight.train: run folder checked")
+  if jax.process_index() == 0:
+    claim_output_dir(out, RUN_MARKERS, marker_data={"command": "relight.train"}, checked=True)
+  else:
+    out.mkdir(parents=True, exist_ok=True)
   if jax.process_index() == 0:
     (out / "config.gin").write_text(gin.config_str())
 
@@ -737,6 +755,42 @@ def _progress(enabled, stage_start, stage_end, step, k, stage, decoder_k=None):
   return tqdm(total=stage_end - stage_start, initial=step - stage_start, desc=name, dynamic_ncols=True)
 
 
+GIN_DIR = Path(__file__).resolve().parents[2] / "gin_configs" / "relight"
+
+
+def configs_from_gin(files, bindings=()) -> dict:
+  """What relight gin files (e.g. GIN_DIR / "paper.gin") set, as train would read it.
+
+  Returns {"unet": UNetConfig, "vae": VAEConfig, "image_size", "frames" (the largest
+  stage's), "compute_dtype"}; parameters a file leaves unbound take train's defaults.
+  Clears gin before and after; bad files, bindings or values raise InputError naming them.
+  """
+  import inspect  # noqa: PLC0415
+  from eval.gin_files import bad_value, parse_gin  # noqa: PLC0415
+  files = [str(f) for f in ([files] if isinstance(files, (str, Path)) else files)]
+  defaults = {k: v.default for k, v in inspect.signature(train).parameters.items()}
+
+  def query(name):
+    try:
+      return gin.query_parameter(f"train.{name}")
+    except ValueError:  # not bound in the files
+      return defaults[name]
+
+  with gin.unlock_config():
+    try:
+      parse_gin(files, bindings, bindings_flag="--gin_bindings")
+      try:
+        unet_config, vae_config = unet_lib.UNetConfig(), vae_lib.VAEConfig()
+      except (ValueError, TypeError) as e:
+        raise bad_value(e, files, "--gin_bindings") from None
+      stages = query("stages")
+      stages = [] if stages is gin.REQUIRED else [as_stage(s) for s in stages]
+      return {"unet": unet_config, "vae": vae_config, "image_size": query("image_size"),
+              "frames": max((s.frames for s in stages), default=1), "compute_dtype": query("compute_dtype")}
+    finally:
+      gin.clear_config()
+
+
 def _log(message: str) -> None:
   if jax.process_index() == 0:
     print(f"[relight.train] {message}", file=sys.stderr, flush=True)
@@ -747,6 +801,8 @@ def main(argv=None):
   parser.add_argument("--gin_configs", nargs="+", default=[], help="gin files (e.g. gin_configs/relight/tiny_cpu.gin)")
   parser.add_argument("--gin_bindings", nargs="*", default=[], help="extra gin bindings")
   parser.add_argument("--out", required=True, help="run folder (resumes if it holds checkpoints)")
+  parser.add_argument("--overwrite", action="store_true",
+                      help="write into an existing --out that is not a run folder (files of the same name are replaced)")
   parser.add_argument("--coordinator", default=None, help="host:port of jax.distributed (multi-host)")
   parser.add_argument("--num_processes", type=int, default=1)
   parser.add_argument("--process_id", type=int, default=0)
@@ -763,7 +819,7 @@ def _main(args) -> int:
   parse_gin(args.gin_configs, args.gin_bindings, bindings_flag="--gin_bindings")
   from eval.errors import InputError
   try:
-    result = train(args.out)
+    result = train(args.out, overwrite=args.overwrite)
   except InputError as err:  # gin appends "In call to configurable ..." lines: keep one line
     raise InputError(err.path, err.problem) from None
   _log(f"done: step {result['step']} stage {result['stage']} loss {result['loss']:.5f}"

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import relight_tiny
+from launch import tpu
 from relight import train
 
 relight_tiny.share_compiled_programs()
@@ -37,7 +38,7 @@ def test_two_processes_match_one_device(dataset, tmp_path):
                          "--timeout", "400", "--",
                          "--gin_bindings", *relight_tiny.gin_bindings(dataset, stages=RUN["stages"])],
                         capture_output=True, text=True, timeout=500)
-  logs = "".join(p.read_text()[-3000:] for p in sorted((out / "launch").glob("*.log")))
+  logs = "".join(p.read_text()[-3000:] for p in sorted(tpu.local_logs(out).glob("*.log")))
   assert proc.returncode == 0, proc.stderr + logs
   assert json.loads((out / "run.json").read_text())["mesh"] == {"data": 8, "fsdp": 1}  # one mesh over both hosts' 8 devices
   np.testing.assert_allclose(relight_tiny.read_losses(out), relight_tiny.read_losses(tmp_path / "one"),

@@ -109,3 +109,28 @@ def test_tiny_step_compiled_by_the_tpu_compiler_with_fsdp(tmp_path, capsys):
   split, whole = state_bytes(2), state_bytes(1)
   assert abs(m["alias_size_in_bytes"] - split) <= 0.01 * split, (m, split)  # the donated state, split
   assert whole / 2 <= split < 0.85 * whole, (split, whole)
+@pytest.mark.slow  # traces the paper UNet and its optimizer state abstractly (~10 s CPU)
+def test_paper_sizing_reads_the_paper_gin():
+  """`config="paper"` is gin_configs/relight/paper.gin: SD1.5's UNet (its parameter count, an
+  outside number), 64 views of 512 px as 64 x 64 latents, bf16; remat is the flag's, not the file's."""
+  from test_unet import OUR_DELTA, SD15_UNET_PARAMS  # noqa: PLC0415
+  _, _, facts, _ = sizing.unet_train_step(config="paper")
+  assert facts["unet_params"] == SD15_UNET_PARAMS + OUR_DELTA
+  assert (facts["image_size"], facts["frames"], facts["latent_hw"]) == (512, 64, [64, 64])
+  assert facts["compute_dtype"] == "bfloat16" and facts["unet_config"]["remat"] is False
+  assert facts["state_bytes_total"] == 16 * facts["unet_params"]
+  _, _, remat, _ = sizing.unet_train_step(config="paper", frames=8, remat=True)
+  assert remat["unet_config"]["remat"] is True and remat["frames"] == 8
+
+
+def test_the_size_cli_replaces_only_a_sizing_report(tmp_path):
+  """`relight.cli size --out F` may replace F when it is a report (sizing.is_report), not other JSON."""
+  import json  # noqa: PLC0415
+  report = tmp_path / "sizing.json"
+  report.write_text(json.dumps(sizing.size_step(config="tiny", frames=2, image_size=32, compile=False)))
+  notes = tmp_path / "notes.json"
+  notes.write_text(json.dumps({"config": "mine", "todo": "size the pod"}))
+  broken = tmp_path / "broken.json"
+  broken.write_text(report.read_text()[:50])
+  assert sizing.is_report(report)
+  assert not any(sizing.is_report(p) for p in (notes, broken, tmp_path / "absent.json", tmp_path))
