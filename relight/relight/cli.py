@@ -13,8 +13,10 @@
   python -m relight.cli export --run RUN --out CKPT
     Writes an inference checkpoint (EMA weights of both models + record) from a
     training run: what the README demo ships (a few MB).
-  python -m relight.cli size [--config paper|tiny] [--devices 8] [--fsdp 1] --out REPORT.json
-    Paper-size sizing (see relight.sizing).
+  python -m relight.cli size [--config paper|tiny] [--target v5p:4x4x4 | --devices 8] [--fsdp 1]
+      [--frames N] [--remat] [--unet-fields JSON] --out REPORT.json
+    Paper-size sizing (see relight.sizing): the TPU compiler's figures for a TPU slice, or
+    the CPU compiler's for a simulated CPU mesh.
 
 CKPT is a training run folder (its latest checkpoint) or an export folder.
 """
@@ -328,6 +330,17 @@ def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=
 # ----------------------------------------------------------------------------- main
 
 
+def _json_object(text: str) -> dict:
+  """argparse type: a JSON object (argparse puts the flag's name before our message)."""
+  try:
+    value = json.loads(text)
+  except ValueError as err:
+    raise argparse.ArgumentTypeError(f"not JSON ({err}): {text!r}") from None
+  if not isinstance(value, dict):
+    raise argparse.ArgumentTypeError(f"not a JSON object: {text!r}")
+  return value
+
+
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(prog="python -m relight.cli", description=__doc__.split("\n\n")[0])
   sub = parser.add_subparsers(dest="command", required=True)
@@ -356,9 +369,15 @@ def main(argv=None) -> int:
   e.add_argument("--steps", type=int_at_least(1), default=None,
                  help="validated sampler steps (recorded as the default)")
   e.add_argument("--guidance", type=float, default=None, help="validated guidance scale (recorded as the default)")
-  s = sub.add_parser("size", help="paper-size sizing report (eval_shape + compile on a simulated mesh)")
+  s = sub.add_parser("size", help="paper-size sizing report (eval_shape + compile for a TPU slice or a CPU mesh)")
   s.add_argument("--config", default="paper", choices=("paper", "tiny"))
-  s.add_argument("--devices", type=int_at_least(1), default=8, help="simulated CPU devices")
+  s.add_argument("--target", default=None,
+                 help="TPU topology (v5p:4x4x4, v5e:8x8) or accelerator type (v5p-128): compile with "
+                      "the TPU compiler for that slice (needs libtpu: requirements/tpu.txt)")
+  s.add_argument("--devices", type=int_at_least(1), default=8, help="simulated CPU devices (without --target)")
+  s.add_argument("--unet-fields", type=_json_object, default=None,
+                 help='UNetConfig fields replacing the preset\'s, as JSON (a run record\'s "unet_config" or a '
+                      'few fields: \'{"channels": [64, 128]}\')')
   s.add_argument("--fsdp", type=int_at_least(1), default=1)
   s.add_argument("--frames", type=int_at_least(2), default=None)
   s.add_argument("--image-size", type=int_at_least(8), default=None)
@@ -385,9 +404,26 @@ def _run(args) -> None:
     if Path(args.out).exists() and not (args.overwrite or sizing.is_report(args.out)):
       raise InputError(args.out, "exists and is not a sizing report; choose another --out, "
                                  "or pass --overwrite to replace it")
-    report = sizing.size_in_subprocess(config=args.config, devices=args.devices, fsdp=args.fsdp,
-                                       frames=args.frames, image_size=args.image_size,
-                                       per_device_batch=args.per_device_batch, remat=args.remat)
+    # Bad fields, a bad slice name or a missing compiler are said before the subprocess starts.
+    try:
+      if args.unet_fields:
+        sizing.unet_config(args.config, fields=args.unet_fields)
+    except InputError:  # the config's own gin file
+      raise
+    except (TypeError, ValueError) as err:  # gin appends "In call to configurable ..." lines
+      raise InputError("--unet-fields", str(err).splitlines()[0]) from None
+    if args.target:
+      try:
+        sizing.parse_target(args.target)
+        sizing.require_libtpu()
+      except (ValueError, RuntimeError) as err:
+        raise InputError("--target", str(err)) from None
+    common = dict(config=args.config, fsdp=args.fsdp, frames=args.frames, image_size=args.image_size,
+                  per_device_batch=args.per_device_batch, remat=args.remat, unet_fields=args.unet_fields)
+    if args.target:  # abstract TPU devices: this process can compile for them as it is
+      report = sizing.size_step(target=args.target, **common)
+    else:  # a CPU mesh of --devices devices needs a fresh jax
+      report = sizing.size_in_subprocess(devices=args.devices, **common)
     atomic_write_text(args.out, json.dumps(report, indent=1))
     print(sizing.summary(report))
 

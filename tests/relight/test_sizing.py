@@ -1,12 +1,15 @@
 """Sizing on the tiny config: abstract build, lowered + compiled sharded step,
-XLA cost and memory analyses that track the model and the mesh."""
+XLA cost and memory analyses that track the model and the mesh; TPU targets
+compiled by the TPU compiler (libtpu) for abstract slices."""
+import json
 import math
 
 import jax
 import pytest
 from flax import nnx
 
-from relight import sizing, unet
+from relight import cli, sizing, unet
+from required_deps import require
 
 
 def brute_force_param_count(config):
@@ -46,6 +49,66 @@ def test_remat_option_recomputes_the_forward_pass():
   assert "remat" in sizing.summary(remat)
 
 
+@pytest.mark.parametrize("name, topology, accelerator, chips, hosts", [
+    ("v5p:4x4x4", "v5p:4x4x4", "v5p-128", 64, 16),
+    ("v5p-64", "v5p:2x4x4", "v5p-64", 32, 8),       # gcloud counts v5p TensorCores: 2 per chip
+    ("v5litepod-64", "v5e:8x8", "v5litepod-64", 64, 16),
+    ("V6E:8x8", "v6e:8x8", "v6e-64", 64, 16),
+    ("v5e:2x2", "v5e:2x2", "v5litepod-4", 4, 1),
+])
+def test_target_names(name, topology, accelerator, chips, hosts):
+  t = sizing.parse_target(name)
+  assert (t.topology, t.accelerator_type, t.chips, t.hosts) == (topology, accelerator, chips, hosts)
+  assert sizing.parse_target(t.accelerator_type) == t  # the two names are one slice
+
+
+@pytest.mark.parametrize("name", ["v7x:2x2", "v5p:4x4", "v5p-3", "gpu", "v6e-12"])
+def test_bad_target_is_refused_with_the_names_that_work(name):
+  with pytest.raises(ValueError, match="unknown TPU target.*v5p:4x4x4"):
+    sizing.parse_target(name)
+
+
+# relight_tiny's one-level UNet (a fast compile), 64 wide so that its 3x3 kernels (36,864
+# weights) are over MIN_FSDP_SIZE and FSDP splits them; attention left to the target.
+TPU_UNET = {"channels": [64], "attention_levels": [True], "head_dim": 16, "norm_groups": 8, "context_dim": 16}
+
+
+@pytest.mark.slow  # one TPU compile of a one-level UNet's train step (~30 s of CPU)
+@pytest.mark.tpu_compiler
+def test_tiny_step_compiled_by_the_tpu_compiler_with_fsdp(tmp_path, capsys):
+  require("libtpu", "TPU-compiler sizing needs the tpu extra (pip install -r requirements/tpu.txt)")
+  # 64 px, 2 frames: 128 tokens per scene at the top level, the splash kernel's minimum.
+  out = tmp_path / "tpu.json"
+  code = cli.main(["size", "--config", "tiny", "--target", "v5p:2x2x1", "--fsdp", "2", "--frames", "2",
+                   "--image-size", "64", "--unet-fields", json.dumps(TPU_UNET), "--out", str(out)])
+  printed = capsys.readouterr()
+  assert code == 0, printed.err[-3000:]
+  report = json.loads(out.read_text())
+  assert report["target"] == "v5p:2x2x1" and report["accelerator_type"] == "v5p-8"
+  assert report["platform"] == "tpu" and report["device_kind"] == "TPU v5"
+  assert report["devices"] == 4 and report["mesh"] == {"data": 2, "fsdp": 2}
+  assert report["unet_params"] == brute_force_param_count(sizing.unet_config("tiny", fields=TPU_UNET))
+  # The kernels follow the target, not this CPU host: splash attention is in the program.
+  assert report["attention_impl"] == "splash" and report["mosaic_kernels"] >= 1
+  assert report["fits"] and report["est_step_seconds"] > 0 and report["compile_seconds"] > 0
+  assert report["flops_per_device"] > 0
+  m = report["per_device_memory"]
+  assert m["temp_size_in_bytes"] > 0 and m["peak_estimate_bytes"] >= m["argument_size_in_bytes"]
+  assert "TPU v5" in printed.out and "attention splash" in printed.out
+  # FSDP over 2 chips. The reference: the TPU compiler's bytes per chip of the train state
+  # alone (an identity program on it, laid out split and replicated), since TPU tiling pads
+  # small arrays (16 bytes x parameters is far off) and leaves under MIN_FSDP_SIZE stay whole.
+  devices = sizing.target_devices(sizing.parse_target("v5p:2x2x1"))
+
+  def state_bytes(fsdp):
+    _, args, _, (_, state_sh) = sizing.unet_train_step(config="tiny", fsdp=fsdp, frames=2, image_size=64,
+                                                        devices=devices, unet_fields=TPU_UNET)
+    identity = jax.jit(lambda s: s, in_shardings=(state_sh,), out_shardings=state_sh, donate_argnums=(0,))
+    return identity.trace(args[0]).lower().compile().memory_analysis().argument_size_in_bytes
+
+  split, whole = state_bytes(2), state_bytes(1)
+  assert abs(m["alias_size_in_bytes"] - split) <= 0.01 * split, (m, split)  # the donated state, split
+  assert whole / 2 <= split < 0.85 * whole, (split, whole)
 @pytest.mark.slow  # traces the paper UNet and its optimizer state abstractly (~10 s CPU)
 def test_paper_sizing_reads_the_paper_gin():
   """`config="paper"` is gin_configs/relight/paper.gin: SD1.5's UNet (its parameter count, an

@@ -57,9 +57,14 @@ def test_eight_devices_with_fsdp_match_one(dataset, one_device_run, tmp_path):
     m.MIN_FSDP_SIZE = old
   assert r1["step"] == r8["step"] == TOTAL
   assert r8["mesh"].devices.size == 8 and dict(r8["mesh"].shape) == {"data": 2, "fsdp": 4}
-  kernel = r8["state"]["unet"]["params"]["conv_in"]["kernel"]
+  unet = r8["state"]["unet"]
+  kernel = unet["params"]["conv_in"]["kernel"]
   assert "fsdp" in tuple(kernel.sharding.spec)
   assert kernel.addressable_shards[0].data.size == kernel.size // 4
+  adam = unet["opt"][-1]  # train.optimizer: (clip, adam); its moments and the EMA split alike
+  for moment in (adam["mu"] if isinstance(adam, dict) else adam.mu, adam["nu"] if isinstance(adam, dict) else adam.nu,
+                 unet["ema"]):
+    assert moment["conv_in"]["kernel"].sharding.spec == kernel.sharding.spec
   l1, l8 = relight_tiny.read_losses(out1), relight_tiny.read_losses(out8)
   assert [s for s, _ in l1] == list(range(1, TOTAL + 1))
   np.testing.assert_allclose([v for _, v in l8], [v for _, v in l1], rtol=2e-5)
