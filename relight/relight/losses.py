@@ -40,7 +40,7 @@ def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, reference_weight=0.
       "pixel_residual"}: adds weight * MSE, over the non-reference views, between the
       images the x0 prediction decodes to (relight.conditioning.compose, as the
       sampler's result is composed) and the target images [B, N, H, W, 3] in [-1, 1];
-      the decoder is fixed (no gradient to the VAE).
+      the trainer differentiates the UNet's parameters only, so the decoder stays fixed.
   Returns:
     loss, stats {"loss", "mse_nonref", "mse_ref", "drop_fraction"} (+ "pixel_mse").
   """
@@ -68,8 +68,8 @@ def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, reference_weight=0.
   is_ref = raymap_lib.reference_views(batch["reference_map"])
   weights = jnp.where(is_ref, reference_weight, 1.0)
   loss = jnp.sum(per_view * weights) / jnp.maximum(jnp.sum(weights), 1e-8)
-  mean_over = lambda m: jnp.sum(per_view * m) / jnp.maximum(jnp.sum(m), 1.0)
-  stats = {"mse_nonref": mean_over(~is_ref), "mse_ref": mean_over(is_ref),
+  mean_over = lambda values, m: jnp.sum(values * m) / jnp.maximum(jnp.sum(m), 1.0)  # over views in m
+  stats = {"mse_nonref": mean_over(per_view, ~is_ref), "mse_ref": mean_over(per_view, is_ref),
            "drop_fraction": jnp.mean(drop.astype(jnp.float32))}
   if pixel_loss is not None:
     x0_pred, _ = schedule.to_x0_eps(pred.astype(jnp.float32), x_t, alpha, sigma)
@@ -79,8 +79,7 @@ def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, reference_weight=0.
                                   pixel_residual=pixel_loss.get("pixel_residual", False))
     targets = pixel_loss["targets"].astype(jnp.float32)
     pixel_view = jnp.mean(jnp.square(images - targets), axis=(2, 3, 4))  # [B, N]
-    nonref = (~is_ref).astype(jnp.float32)
-    pixel_mse = jnp.sum(pixel_view * nonref) / jnp.maximum(jnp.sum(nonref), 1.0)
+    pixel_mse = mean_over(pixel_view, ~is_ref)
     loss = loss + pixel_loss["weight"] * pixel_mse
     stats["pixel_mse"] = pixel_mse
   stats["loss"] = loss
