@@ -1,14 +1,21 @@
 """Device mesh, mesh axes and sharding rules of every trainer, in one place.
 
 relight's trainer (`relight.mesh` is this module) and nerfcast's trainer and renderer
-take every mesh and every NamedSharding from here. The mesh has two axes:
+take every mesh and every NamedSharding from here. The mesh has two axes, and
+a third where a scene's views are split:
   'data': data parallelism; each device holds whole examples (scenes, rays).
   'fsdp': fully-sharded data parallelism; the batch is split over it too, and
           parameter-like leaves (params, EMA, Adam moments) are split over it
           along one dimension, so a model too big for one device fits on several.
+  'views' (only when views > 1; the innermost axis, so a view group stays on one
+          host): a scene's frames are split over it. The UNet's convolutions
+          and MLPs are per view, so XLA keeps their activations split; the 3D
+          attention gathers every view's keys and values (relight.attention).
+          One scene's activations then fit a chip they do not fit whole.
 
 Rules:
   batch arrays    [B, ...]  -> B split over ('data', 'fsdp')
+                  [B, N, ...] on a mesh with 'views' -> also N split over 'views'
   param-like leaf [d0, ...] -> replicated when fsdp == 1; otherwise the largest
                                dimension divisible by the fsdp size (leaves of
                                >= MIN_FSDP_SIZE elements only) is split over
@@ -31,12 +38,14 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 DATA_AXIS = "data"
 FSDP_AXIS = "fsdp"
+VIEWS_AXIS = "views"
 BATCH_AXES = (DATA_AXIS, FSDP_AXIS)
 MIN_FSDP_SIZE = 2 ** 14  # small leaves (biases, norms) stay replicated
 
 
-def make_mesh(num_devices: int | None = None, fsdp: int = 1, devices=None) -> Mesh:
-  """A ('data', 'fsdp') mesh over the first `num_devices` devices (default: all).
+def make_mesh(num_devices: int | None = None, fsdp: int = 1, devices=None, views: int = 1) -> Mesh:
+  """A ('data', 'fsdp') mesh over the first `num_devices` devices (default: all);
+  ('data', 'fsdp', 'views') when views > 1.
 
   Devices are ordered process by process, so with several hosts each host's
   devices are contiguous along the batch axes (each host loads its own rows).
@@ -48,8 +57,18 @@ def make_mesh(num_devices: int | None = None, fsdp: int = 1, devices=None) -> Me
     raise ValueError(f"asked for a mesh of {num_devices} devices but {len(devices)} are available")
   if fsdp < 1 or num_devices % fsdp:
     raise ValueError(f"fsdp={fsdp} must divide the number of devices ({num_devices})")
-  grid = np.array(devices[:num_devices], dtype=object).reshape(num_devices // fsdp, fsdp)
-  return Mesh(grid, BATCH_AXES)
+  if views < 1 or num_devices % (fsdp * views):
+    raise ValueError(f"fsdp={fsdp} x views={views} must divide the number of devices ({num_devices})")
+  if views == 1:
+    grid = np.array(devices[:num_devices], dtype=object).reshape(num_devices // fsdp, fsdp)
+    return Mesh(grid, BATCH_AXES)
+  grid = np.array(devices[:num_devices], dtype=object).reshape(num_devices // (fsdp * views), fsdp, views)
+  return Mesh(grid, BATCH_AXES + (VIEWS_AXIS,))
+
+
+def views_parallelism(mesh) -> int:
+  """How many ways a scene's views are split (1 without a 'views' axis)."""
+  return mesh.shape[VIEWS_AXIS] if VIEWS_AXIS in mesh.axis_names else 1
 
 
 def batch_parallelism(mesh: Mesh) -> int:
@@ -64,13 +83,16 @@ def check_batch_size(batch_size: int, mesh: Mesh) -> None:
                      f"{n} ({dict(mesh.shape)})")
 
 
-def batch_spec(ndim: int | None = None) -> P:
-  """Leading axis over the batch axes; the others (any number) replicated."""
-  return P(BATCH_AXES)
+def batch_spec(ndim: int | None = None, views: bool = False) -> P:
+  """Leading axis over the batch axes; with `views`, the second (views) over 'views';
+  the others (any number) replicated."""
+  return P(BATCH_AXES, VIEWS_AXIS) if views else P(BATCH_AXES)
 
 
 def batch_sharding(mesh: Mesh, ndim: int | None = None) -> NamedSharding:
-  return NamedSharding(mesh, batch_spec(ndim))
+  """Arrays [B, ...]; on a mesh with 'views', arrays [B, N, ...] (ndim >= 2) split N too."""
+  views = views_parallelism(mesh) > 1 and (ndim is None or ndim >= 2)
+  return NamedSharding(mesh, batch_spec(ndim, views=views))
 
 
 def replicated(mesh: Mesh) -> NamedSharding:
@@ -98,8 +120,9 @@ def state_shardings(mesh: Mesh, tree):
 
 
 def batch_shardings(mesh: Mesh, batch):
-  """NamedShardings for a dict (pytree) of batch arrays, all split along axis 0."""
-  return jax.tree.map(lambda x: batch_sharding(mesh), batch)
+  """NamedShardings for a dict (pytree) of batch arrays, all split along axis 0
+  (and along axis 1, the views, on a mesh with 'views')."""
+  return jax.tree.map(lambda x: batch_sharding(mesh, len(np.shape(x))), batch)
 
 
 def local_batch_slice(global_batch_size: int) -> slice:
@@ -117,12 +140,10 @@ def global_batch(mesh: Mesh, local_batch: dict, global_size: int | None = None) 
   local_batch: arrays [B_local, ...] for this process (B_local = global_size /
   process_count); every process calls this with its own rows, in process order.
   """
-  sharding = batch_sharding(mesh)
-
   def make(x):
     x = np.asarray(x)
     shape = None if global_size is None else (global_size,) + x.shape[1:]
-    return jax.make_array_from_process_local_data(sharding, x, shape)
+    return jax.make_array_from_process_local_data(batch_sharding(mesh, x.ndim), x, shape)
   return jax.tree.map(make, local_batch)
 
 

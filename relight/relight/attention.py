@@ -68,7 +68,7 @@ def attention(q, k, v, *, kv_lengths=None, mask=None, implementation=None,
   if mask is not None and impl in ("cudnn", "splash"):
     _log.info("attention: dense mask given, %s cannot take it; using blockwise", impl)
     impl = "blockwise"
-  if impl == "splash" and not splash_fits(q.shape[1], k.shape[1]):
+  if impl == "splash" and not splash_fits(q.shape[1], k.shape[1], _context_views()):
     # The UNet's cross-attention (a view's tokens to its few pose tokens) and small
     # levels: the kernel needs Lq == Lk, a multiple of 128.
     _log.info("attention: Lq=%d, Lk=%d do not fit splash; using blockwise", q.shape[1], k.shape[1])
@@ -109,62 +109,82 @@ def _cudnn_attention(q, k, v, kv_lengths):
   return jnp.where((lengths > 0)[:, None, None, None], out, 0).astype(q.dtype)
 
 
-def splash_fits(lq: int, lk: int) -> bool:
-  """Whether the splash kernel takes these sequence lengths."""
-  return lq == lk and lq % 128 == 0
+def splash_fits(lq: int, lk: int, views: int = 1) -> bool:
+  """Whether the splash kernel takes these sequence lengths (self-attention, a multiple of
+  128), with the queries split `views` ways (the mesh's 'views' axis) in multiples of 128."""
+  return lq == lk and lq % (128 * views) == 0
+
+
+def _context_views() -> int:
+  """How many ways the context mesh splits a scene's views (1 without a 'views' axis)."""
+  from eval import sharding as sharding_lib
+  mesh = jax.sharding.get_abstract_mesh()
+  names = mesh.axis_names or ()
+  return mesh.shape[sharding_lib.VIEWS_AXIS] if sharding_lib.VIEWS_AXIS in names else 1
 
 
 def splash_attention(q, k, v, *, kv_lengths=None, block=512, interpret=False):
   """Pallas TPU splash attention; key padding via segment ids.
 
   Requires Lq == Lk, a multiple of 128 (blocks shrink to fit). Runs on TPU, or
-  anywhere with `interpret=True` (slow; for checking).
+  anywhere with `interpret=True` (slow; for checking). On a mesh whose 'views'
+  axis splits a scene's views, each shard attends with its own views' queries to
+  every view's keys and values (gathered over 'views'; the sequence is view-major).
   """
   from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_kernel as sk
   from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_mask as sm
   b, lq, h, d = q.shape
   lk = k.shape[1]
-  if not splash_fits(lq, lk):
-    raise ValueError(f"splash_attention: needs Lq == Lk, multiple of 128; got {lq}, {lk}")
-  blk = math.gcd(block, lq)
-  sizes = sk.BlockSizes(block_q=blk, block_kv=blk, block_kv_compute=blk,
-                        block_q_dkv=blk, block_kv_dkv=blk, block_kv_dkv_compute=blk,
-                        block_q_dq=blk, block_kv_dq=blk)
-  mask = sm.MultiHeadMask([sm.FullMask((lq, lk)) for _ in range(h)])
-  kernel = sk.make_splash_mha_single_device(mask, block_sizes=sizes, interpret=interpret)
+  if not splash_fits(lq, lk, _context_views()):
+    raise ValueError(f"splash_attention: needs Lq == Lk, a multiple of 128 per 'views' shard; got {lq}, {lk} "
+                     f"split {_context_views()} ways")
   scale = 1.0 / math.sqrt(d)
   lengths = jnp.full((b,), lk, jnp.int32) if kv_lengths is None else kv_lengths.astype(jnp.int32)
 
   def per_shard(q, k, v, lengths):
+    lq_shard = q.shape[1]  # lq, or lq / views: this shard's views' queries
+    bq, bk = math.gcd(block, lq_shard), math.gcd(block, lk)
+    sizes = sk.BlockSizes(block_q=bq, block_kv=bk, block_kv_compute=bk,
+                          block_q_dkv=bq, block_kv_dkv=bk, block_kv_dkv_compute=bk,
+                          block_q_dq=bq, block_kv_dq=bk)
+    mask = sm.MultiHeadMask([sm.FullMask((lq_shard, lk)) for _ in range(h)])
+    kernel = sk.make_splash_mha_single_device(mask, block_sizes=sizes, interpret=interpret)
     qh, kh, vh = (jnp.swapaxes(x, 1, 2) for x in (q * scale, k, v))  # [B, H, L, D]
     # Query segment 1 attends only keys of segment 1 (the valid prefix).
     kv_seg = (jnp.arange(lk)[None] < lengths[:, None]).astype(jnp.int32)
-    q_seg = jnp.ones(kv_seg.shape[:1] + (lq,), jnp.int32)
+    q_seg = jnp.ones(kv_seg.shape[:1] + (lq_shard,), jnp.int32)
     out = jax.vmap(lambda a, bb, c, qs, ks: kernel(a, bb, c, segment_ids=sk.SegmentIds(qs, ks)))(
         qh, kh, vh, q_seg, kv_seg)
     out = jnp.where((lengths > 0)[:, None, None, None], out, 0)
     return jnp.swapaxes(out, 1, 2).astype(q.dtype)
 
-  return _over_batch_shards(per_shard, b)(q, k, v, lengths)
+  return _over_shards(per_shard, b)(q, k, v, lengths)
 
 
-def _over_batch_shards(fn, batch: int):
-  """fn on each device's slice of the batch axis, when traced under a mesh (jax.set_mesh).
+def _over_shards(fn, batch: int):
+  """fn on each device's slice of the batch axis (and of the query sequence, over
+  'views'), when traced under a mesh (jax.set_mesh).
 
   A Mosaic kernel cannot be partitioned by XLA: on a mesh it must be called per
-  shard. The batch (scenes) is split over the mesh's batch axes (eval.sharding);
-  without a context mesh (one device, tests, interpret mode) fn runs as is.
+  shard. The batch (scenes) is split over the mesh's batch axes (eval.sharding),
+  a scene's views over 'views': the queries stay split, the keys and values are
+  gathered whole. Without a context mesh (one device, tests, interpret mode) fn
+  runs as is.
   """
   from eval import sharding as sharding_lib
   mesh = jax.sharding.get_abstract_mesh()
   axes = tuple(a for a in sharding_lib.BATCH_AXES if a in (mesh.axis_names or ()))
-  if not axes or math.prod(mesh.shape[a] for a in axes) == 1:
+  ways = math.prod(mesh.shape[a] for a in axes) if axes else 1
+  views = _context_views()
+  if ways == 1 and views == 1:
     return fn
-  ways = math.prod(mesh.shape[a] for a in axes)
   if batch % ways:
     raise ValueError(f"splash_attention: batch {batch} is not divisible by the mesh's {ways} batch shards")
-  spec = jax.sharding.PartitionSpec(axes)
-  return jax.shard_map(fn, mesh=mesh, in_specs=(spec, spec, spec, spec), out_specs=spec, check_vma=False)
+  P = jax.sharding.PartitionSpec
+  whole = P(axes or None)
+  queries = P(axes or None, sharding_lib.VIEWS_AXIS) if views > 1 else whole
+  return jax.shard_map(fn, mesh=mesh, in_specs=(queries, whole, whole, whole), out_specs=queries,
+                       check_vma=False)
 
 
 # ----------------------------------------------------------------------------

@@ -381,7 +381,10 @@ def main(argv=None) -> int:
   s.add_argument("--fsdp", type=int_at_least(1), default=1)
   s.add_argument("--frames", type=int_at_least(2), default=None)
   s.add_argument("--image-size", type=int_at_least(8), default=None)
-  s.add_argument("--per-device-batch", type=int_at_least(1), default=1)
+  s.add_argument("--per-device-batch", type=int_at_least(1), default=1,
+                 help="scenes per device (per group of --views devices)")
+  s.add_argument("--views", type=int_at_least(1), default=1,
+                 help="split each scene's frames over this many devices (a 'views' mesh axis)")
   s.add_argument("--remat", action="store_true", help="recompute UNet block activations in the backward pass")
   s.add_argument("--out", required=True, help="JSON report path (an earlier report there is replaced)")
   s.add_argument("--overwrite", action="store_true", help="replace an existing --out that is not a sizing report")
@@ -418,8 +421,16 @@ def _run(args) -> None:
         sizing.require_libtpu()
       except (ValueError, RuntimeError) as err:
         raise InputError("--target", str(err)) from None
+    chips = sizing.parse_target(args.target).chips if args.target else args.devices
+    if chips % (args.fsdp * args.views):
+      raise InputError("--fsdp/--views", f"fsdp {args.fsdp} x views {args.views} must divide the "
+                                          f"{chips} devices of {args.target or '--devices'}")
+    frames = args.frames or sizing.preset_frames(args.config)
+    if frames % args.views:
+      raise InputError("--views", f"{args.views} must divide the frames ({frames})")
     common = dict(config=args.config, fsdp=args.fsdp, frames=args.frames, image_size=args.image_size,
-                  per_device_batch=args.per_device_batch, remat=args.remat, unet_fields=args.unet_fields)
+                  per_device_batch=args.per_device_batch, remat=args.remat, unet_fields=args.unet_fields,
+                  views=args.views)
     if args.target:  # abstract TPU devices: this process can compile for them as it is
       report = sizing.size_step(target=args.target, **common)
     else:  # a CPU mesh of --devices devices needs a fresh jax

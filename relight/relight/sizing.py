@@ -49,7 +49,7 @@ from relight import schedule as schedule_lib
 from relight import train as train_lib
 from relight import unet as unet_lib
 from relight import vae as vae_lib
-from relight.topology import Target, parse_target  # noqa: F401  (sizing's names for them)
+from relight.topology import PEAK_BF16_FLOPS, Target, parse_target  # noqa: F401  (sizing's names for them)
 
 PAPER_GIN = train_lib.GIN_DIR / "paper.gin"  # the paper's settings: the one place they are written
 TINY = {"image_size": 32, "frames": 4, "compute_dtype": "float32"}  # UNetConfig / VAEConfig defaults
@@ -61,6 +61,11 @@ def _configs(config: str) -> dict:
   if config == "paper":
     return train_lib.configs_from_gin(PAPER_GIN)
   return dict(TINY, unet=unet_lib.UNetConfig(), vae=vae_lib.VAEConfig())
+
+
+def preset_frames(config: str) -> int:
+  """The frames per scene of the named config (what --frames defaults to)."""
+  return _configs(config)["frames"]
 
 
 def require_libtpu() -> None:
@@ -116,7 +121,8 @@ def unet_config(config: str = "paper", *, remat: bool = False, platform: str | N
 
 def unet_train_step(*, config: str = "paper", fsdp: int = 1, frames: int | None = None,
                     image_size: int | None = None, per_device_batch: int = 1, remat: bool = False,
-                    devices=None, compute_dtype: str | None = None, unet_fields: dict | None = None):
+                    devices=None, compute_dtype: str | None = None, unet_fields: dict | None = None,
+                    views: int = 1):
   """(jitted sharded denoiser step, abstract args, facts, (mesh, state shardings)).
 
   config: "paper" (gin_configs/relight/paper.gin) or "tiny" (the code's defaults).
@@ -124,11 +130,15 @@ def unet_train_step(*, config: str = "paper", fsdp: int = 1, frames: int | None 
     devices (`target_devices`) compile for that slice.
   remat: recompute each UNet block's activations in the backward pass (UNetConfig.remat).
   unet_fields: UNetConfig fields replacing the preset's (`unet_config`).
+  views: split each scene's frames over this many devices (the mesh's 'views' axis;
+    `per_device_batch` is then scenes per group of `views` devices).
   """
   preset = _configs(config)
   frames = frames or preset["frames"]
   image_size = image_size or preset["image_size"]
-  mesh = mesh_lib.make_mesh(None, fsdp, devices=devices)
+  if frames % views:
+    raise ValueError(f"views={views} must divide frames ({frames})")
+  mesh = mesh_lib.make_mesh(None, fsdp, devices=devices, views=views)
   platform = mesh.devices.flat[0].platform
   unet_cfg = unet_config(config, remat=remat, platform=platform, fields=unet_fields, preset=preset)
   vae_cfg = preset["vae"]
@@ -160,6 +170,7 @@ def unet_train_step(*, config: str = "paper", fsdp: int = 1, frames: int | None 
       "config": config, "image_size": image_size, "latent_hw": [latent, latent], "frames": frames,
       "tokens_per_scene_top_level": frames * latent * latent, "global_batch_scenes": batch,
       "per_device_batch": per_device_batch, "mesh": dict(mesh.shape), "devices": mesh.devices.size,
+      "views_split": views, "scenes_per_device": per_device_batch / views,
       "platform": platform, "device_kind": mesh.devices.flat[0].device_kind,
       "attention_impl": unet_cfg.attention_impl,
       "compute_dtype": str(dtype), "unet_params": num_params, "unet_config": train_lib._config_dict(unet_cfg),
@@ -170,16 +181,18 @@ def unet_train_step(*, config: str = "paper", fsdp: int = 1, frames: int | None 
 
 def size_step(*, config: str = "paper", fsdp: int = 1, frames: int | None = None,
               image_size: int | None = None, per_device_batch: int = 1, remat: bool = False,
-              compile: bool = True, target: str | None = None, unet_fields: dict | None = None) -> dict:
+              compile: bool = True, target: str | None = None, unet_fields: dict | None = None,
+              views: int = 1) -> dict:
   """Sizing report of the denoiser train step on a TPU `target`, or this process's devices."""
   tpu = parse_target(target) if target else None
   devices = target_devices(tpu) if tpu else None
   step, args, report, (mesh, _) = unet_train_step(config=config, fsdp=fsdp, frames=frames,
                                                   image_size=image_size, per_device_batch=per_device_batch,
-                                                  remat=remat, devices=devices, unet_fields=unet_fields)
+                                                  remat=remat, devices=devices, unet_fields=unet_fields,
+                                                  views=views)
   if tpu:
     report.update(target=tpu.topology, accelerator_type=tpu.accelerator_type, chips=tpu.chips,
-                  hosts=tpu.hosts)
+                  hosts=tpu.hosts, peak_bf16_flops_per_chip=PEAK_BF16_FLOPS[tpu.kind])
   t0 = time.perf_counter()
   with jax.set_mesh(mesh):  # the context mesh the per-shard (Mosaic) kernels are mapped over
     lowered = step.trace(*args).lower()
@@ -187,6 +200,8 @@ def size_step(*, config: str = "paper", fsdp: int = 1, frames: int | None = None
   report["flops_per_step_unpartitioned"] = float(_first(lowered.cost_analysis()).get("flops", float("nan")))
   if compile:
     report.update(_compiled_analyses(lowered, report["devices"]))
+    if tpu and report.get("flops_per_device"):  # the compute-bound floor of the step time
+      report["peak_flops_step_seconds"] = report["flops_per_device"] / PEAK_BF16_FLOPS[tpu.kind]
   return report
 
 
@@ -215,7 +230,9 @@ def _compiled_analyses(lowered, devices: int) -> dict:
   out["flops_per_step"] = flops * devices
   out["bytes_accessed_per_device"] = float(cost.get("bytes accessed", float("nan")))
   if "optimal_seconds" in cost:  # TPU: the compiler's estimate of one step
-    out["est_step_seconds"] = float(cost["optimal_seconds"])
+    # -1 where its cost model does not cover the program (seen with a 'views' axis).
+    est = float(cost["optimal_seconds"])
+    out["est_step_seconds"] = est if est >= 0 else None
   # Pallas/Mosaic kernels (splash attention) in the program: what a TPU run executes.
   out["mosaic_kernels"] = compiled.as_text().count('custom_call_target="tpu_custom_call"')
   mem = compiled.memory_analysis()
@@ -263,7 +280,10 @@ def summary(report: dict) -> str:
                  + f"; compile {report['compile_seconds']} s")
   elif "flops_per_step" in report:
     m = report["per_device_memory"]
-    est = f"; est. step {report['est_step_seconds']:.3g} s" if "est_step_seconds" in report else ""
+    est = (f"; est. step {report['est_step_seconds']:.3g} s" if report.get("est_step_seconds") is not None
+           else "; est. step n/a (no compiler estimate)" if "est_step_seconds" in report else "")
+    if "peak_flops_step_seconds" in report:
+      est += f" (FLOPs at peak {report['peak_flops_step_seconds']:.3g} s)"
     lines.append(f"FLOPs/step {report['flops_per_step']:.3e} ({report['flops_per_device']:.3e} per device); "
                  f"per-device memory: args {gib(m['argument_size_in_bytes'])}, temps {gib(m['temp_size_in_bytes'])}, "
                  f"peak ~{gib(m['peak_estimate_bytes'])}{est}; compile {report['compile_seconds']} s")
@@ -296,6 +316,7 @@ def main(argv=None):
   p.add_argument("--frames", type=int, default=None)
   p.add_argument("--image-size", type=int, default=None)
   p.add_argument("--per-device-batch", type=int, default=1)
+  p.add_argument("--views", type=int, default=1, help="split each scene's frames over this many devices")
   p.add_argument("--remat", action="store_true", help="recompute block activations in the backward pass")
   p.add_argument("--unet-fields", type=json.loads, default=None,
                  help='UNetConfig fields replacing the preset\'s, as JSON: \'{"channels": [16]}\'')
@@ -303,7 +324,7 @@ def main(argv=None):
   a = p.parse_args(argv)
   report = size_step(config=a.config, fsdp=a.fsdp, frames=a.frames, image_size=a.image_size,
                      per_device_batch=a.per_device_batch, remat=a.remat, target=a.target,
-                     unet_fields=a.unet_fields)
+                     unet_fields=a.unet_fields, views=a.views)
   print(json.dumps(report) if a.json else summary(report))
 
 

@@ -14,6 +14,9 @@ TPU_KINDS = {
     "v4": ("v4", "v4", 2, 4, 3), "v5p": ("v5p", "v5p", 2, 4, 3),
     "v5e": ("v5e", "v5litepod", 1, 4, 2), "v6e": ("v6e", "v6e", 1, 4, 2),
 }
+# Peak dense bf16 FLOP/s of one chip (Google Cloud's TPU system-architecture pages): the
+# compute-bound floor of a step's time, FLOPs per chip / peak, where the compiler gives none.
+PEAK_BF16_FLOPS = {"v4": 275e12, "v5p": 459e12, "v5e": 197e12, "v6e": 918e12}
 # The usual slice shapes by chip count (3-D tori for v4/v5p, 2-D for v5e/v6e).
 SHAPES_3D = {4: "2x2x1", 8: "2x2x2", 16: "2x2x4", 32: "2x4x4", 64: "4x4x4", 128: "4x4x8",
              256: "4x8x8", 512: "8x8x8", 1024: "8x8x16", 2048: "8x16x16", 4096: "16x16x16"}

@@ -443,7 +443,7 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
           image_size: int = 32, seed: int = 0, ema_decay: float = 0.999, clip_norm: float = 1.0,
           kl_weight: float = 1e-6, vae_lpips_weight: float = 0.0, vae_lpips_net: str = "alex",
           drop_prob: float = 0.1, compute_dtype: str = "float32",
-          num_devices: int | None = None, fsdp: int = 1, checkpoint_every: int = 100,
+          num_devices: int | None = None, fsdp: int = 1, views: int = 1, checkpoint_every: int = 100,
           max_to_keep: int = 2, async_checkpoints: bool = True, unet_config=None,
           vae_config=None, latent_scale_batches: int = 2, progress: bool = True,
           stop_at_step: int | None = None, decoder_stage=None, color_transfer_inputs: bool = False,
@@ -459,6 +459,9 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
   vae_stage: the VAE stage, {"steps", "lr", "frames"} (frames: views per scene
     in its batches); None or steps 0 trains no VAE (its random init is used).
   batch_size: scenes per global batch (divisible by the mesh's batch parallelism).
+  fsdp, views: the mesh (eval.sharding): parameters, EMA and Adam split over `fsdp`
+    devices; each scene's frames split over `views` devices (every stage's frames
+    divisible by it), for scenes whose activations do not fit one device.
   vae_lpips_weight: weight of an LPIPS term (eval's, net `vae_lpips_net`) in the
     VAE stage, next to L1 + KL; 0 leaves it out. Images must be >= 16 px (alex) or 32 px (vgg).
   stop_at_step: stop (with a checkpoint) after this global step; for tests/benches.
@@ -491,7 +494,7 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
                image_size=image_size, seed=seed, ema_decay=ema_decay, clip_norm=clip_norm,
                kl_weight=kl_weight, vae_lpips_weight=vae_lpips_weight, vae_lpips_net=vae_lpips_net,
                drop_prob=drop_prob, compute_dtype=compute_dtype, num_devices=num_devices, fsdp=fsdp,
-               checkpoint_every=checkpoint_every, max_to_keep=max_to_keep,
+               views=views, checkpoint_every=checkpoint_every, max_to_keep=max_to_keep,
                async_checkpoints=async_checkpoints, unet_config=unet_config, vae_config=vae_config,
                latent_scale_batches=latent_scale_batches, progress=progress, stop_at_step=stop_at_step,
                decoder_stage=decoder_stage, color_transfer_inputs=color_transfer_inputs,
@@ -537,7 +540,7 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
            checkpoint_every, max_to_keep, async_checkpoints, unet_config, vae_config,
            latent_scale_batches, progress, stop_at_step, decoder_stage, color_transfer_inputs,
            residual_latents, max_noise_fraction=0.0, pixel_loss_weight=0.0, pixel_residual=False,
-           init_from=None, overwrite=False) -> _Run:
+           init_from=None, overwrite=False, views=1) -> _Run:
   """Checks the arguments and reads the dataset (before anything is written), then makes
   the run folder, mesh, data iterator, models, initial state, step functions and
   checkpointer. Arguments: train's."""
@@ -573,7 +576,10 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
   paths = dataset if isinstance(dataset, (list, tuple)) else [dataset]
   scene_paths = [p for d in paths for p in data_lib.dataset_scene_paths(d)]  # before writing anything
   data_lib.check_scenes(scene_paths)
-  mesh = mesh_lib.make_mesh(num_devices, fsdp)
+  if views < 1 or any(st.frames % views for st in plan.stages if st.steps):
+    raise InputError("train.views", f"{views} must be >= 1 and divide every stage's frames "
+                                    f"({[st.frames for st in plan.stages if st.steps]})")
+  mesh = mesh_lib.make_mesh(num_devices, fsdp, views=views)
   if batch_size % mesh_lib.batch_parallelism(mesh):
     raise InputError("train.batch_size", f"{batch_size} must be divisible by the mesh's batch parallelism "
                                          f"{mesh_lib.batch_parallelism(mesh)} ({dict(mesh.shape)})")

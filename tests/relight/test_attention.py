@@ -136,3 +136,30 @@ def test_splash_request_falls_back_where_the_kernel_cannot_take_the_shapes():
   assert "pallas_call" not in jaxpr
   np.testing.assert_allclose(np.asarray(attn.attention(q, k, v, implementation="splash")),
                              naive_attention(q, k, v, None), atol=2e-5)
+
+
+def test_splash_with_views_split_over_the_mesh_matches_the_reference():
+  """With a scene's views split over the mesh's 'views' axis (eval.sharding), each shard's
+  queries attend to every view's keys (gathered): the same attention, and gradients, as
+  the float64 reference on the whole sequence, with the reference view's keys cut off."""
+  from eval import sharding
+  rng = np.random.default_rng(5)
+  b, views, tokens, h, d = 2, 4, 128, 1, 64
+  q, k, v = (jnp.asarray(rng.normal(size=(b, views * tokens, h, d)), jnp.float32) for _ in range(3))
+  lengths = jnp.array([views * tokens, (views - 1) * tokens])  # scene 1: its last view dropped
+  mesh = sharding.make_mesh(8, 1, views=views)
+  assert dict(mesh.shape) == {"data": 2, "fsdp": 1, "views": 4}
+  seq = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(sharding.BATCH_AXES, sharding.VIEWS_AXIS))
+  q, k, v = (jax.device_put(a, seq) for a in (q, k, v))
+  loss = lambda q, k, v: jnp.sum(jnp.sin(attn.splash_attention(q, k, v, kv_lengths=lengths, interpret=True,
+                                                               block=128)))
+  with jax.set_mesh(mesh):
+    out = jax.jit(lambda q, k, v: attn.splash_attention(q, k, v, kv_lengths=lengths, interpret=True,
+                                                        block=128))(q, k, v)
+    grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(q, k, v)
+  assert out.sharding.spec[:2] == (sharding.BATCH_AXES, sharding.VIEWS_AXIS)  # stays split
+  np.testing.assert_allclose(np.asarray(out), naive_attention(q, k, v, np.asarray(lengths)), atol=2e-4)
+  ref_loss = lambda q, k, v: jnp.sum(jnp.sin(jnp_naive(q, k, v, lengths, None)))
+  want = jax.grad(ref_loss, argnums=(0, 1, 2))(*(jax.device_get(a) for a in (q, k, v)))
+  for g, w in zip(grads, want):
+    np.testing.assert_allclose(np.asarray(g), np.asarray(w), atol=2e-4)

@@ -75,22 +75,28 @@ TPU_UNET = {"channels": [64], "attention_levels": [True], "head_dim": 16, "norm_
 
 @pytest.mark.slow  # one TPU compile of a one-level UNet's train step (~30 s of CPU)
 @pytest.mark.tpu_compiler
-def test_tiny_step_compiled_by_the_tpu_compiler_with_fsdp(tmp_path, capsys):
+def test_tiny_step_compiled_by_the_tpu_compiler_with_fsdp_and_views(tmp_path, capsys):
   require("libtpu", "TPU-compiler sizing needs the tpu extra (pip install -r requirements/tpu.txt)")
-  # 64 px, 2 frames: 128 tokens per scene at the top level, the splash kernel's minimum.
+  # 64 px, 4 frames split over 2 chips ('views'): 128 query tokens per chip at the top level,
+  # the splash kernel's minimum.
   out = tmp_path / "tpu.json"
-  code = cli.main(["size", "--config", "tiny", "--target", "v5p:2x2x1", "--fsdp", "2", "--frames", "2",
+  code = cli.main(["size", "--config", "tiny", "--target", "v5p:2x2x1", "--fsdp", "2", "--views", "2",
+                   "--frames", "4",
                    "--image-size", "64", "--unet-fields", json.dumps(TPU_UNET), "--out", str(out)])
   printed = capsys.readouterr()
   assert code == 0, printed.err[-3000:]
   report = json.loads(out.read_text())
   assert report["target"] == "v5p:2x2x1" and report["accelerator_type"] == "v5p-8"
   assert report["platform"] == "tpu" and report["device_kind"] == "TPU v5"
-  assert report["devices"] == 4 and report["mesh"] == {"data": 2, "fsdp": 2}
+  assert report["devices"] == 4 and report["mesh"] == {"data": 1, "fsdp": 2, "views": 2}
+  assert report["global_batch_scenes"] == 2 and report["scenes_per_device"] == 0.5
   assert report["unet_params"] == brute_force_param_count(sizing.unet_config("tiny", fields=TPU_UNET))
   # The kernels follow the target, not this CPU host: splash attention is in the program.
   assert report["attention_impl"] == "splash" and report["mosaic_kernels"] >= 1
-  assert report["fits"] and report["est_step_seconds"] > 0 and report["compile_seconds"] > 0
+  assert report["fits"] and report["compile_seconds"] > 0
+  # The compiler's cost model gives -1 (reported as None) with the 'views' collectives.
+  assert report["est_step_seconds"] is None or report["est_step_seconds"] > 0
+  assert report["peak_flops_step_seconds"] == report["flops_per_device"] / 459e12  # v5p's bf16 peak
   assert report["flops_per_device"] > 0
   m = report["per_device_memory"]
   assert m["temp_size_in_bytes"] > 0 and m["peak_estimate_bytes"] >= m["argument_size_in_bytes"]

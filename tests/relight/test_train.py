@@ -43,24 +43,25 @@ def tree_close(a, b, rtol=2e-5, atol=2e-6):
     np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
 
 
-def test_eight_devices_with_fsdp_match_one(dataset, one_device_run, tmp_path):
-  """The batch split over 8 devices (data 2 x fsdp 4) and the parameters sharded 4-way over
-  'fsdp': the same losses and training as on one device."""
+def test_eight_devices_with_fsdp_and_views_match_one(dataset, one_device_run, tmp_path):
+  """The batch split over 8 devices (data 2 x fsdp 2), the parameters sharded 2-way over
+  'fsdp' and each scene's frames split 2-way over 'views': the same losses and training
+  as on one device."""
   out1, r1 = one_device_run
   import relight.mesh as m
   old = m.MIN_FSDP_SIZE
   m.MIN_FSDP_SIZE = 16  # shard even the tiny model's small kernels
   try:
     out8 = tmp_path / "run8"
-    r8 = train.train(out8, dataset=dataset, num_devices=8, fsdp=4, **RUN)
+    r8 = train.train(out8, dataset=dataset, num_devices=8, fsdp=2, views=2, **RUN)
   finally:
     m.MIN_FSDP_SIZE = old
   assert r1["step"] == r8["step"] == TOTAL
-  assert r8["mesh"].devices.size == 8 and dict(r8["mesh"].shape) == {"data": 2, "fsdp": 4}
+  assert r8["mesh"].devices.size == 8 and dict(r8["mesh"].shape) == {"data": 2, "fsdp": 2, "views": 2}
   unet = r8["state"]["unet"]
   kernel = unet["params"]["conv_in"]["kernel"]
   assert "fsdp" in tuple(kernel.sharding.spec)
-  assert kernel.addressable_shards[0].data.size == kernel.size // 4
+  assert kernel.addressable_shards[0].data.size == kernel.size // 2
   adam = unet["opt"][-1]  # train.optimizer: (clip, adam); its moments and the EMA split alike
   for moment in (adam["mu"] if isinstance(adam, dict) else adam.mu, adam["nu"] if isinstance(adam, dict) else adam.nu,
                  unet["ema"]):
