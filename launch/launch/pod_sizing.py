@@ -24,32 +24,50 @@ import json
 import math
 import sys
 
-# HBM per chip (GiB), chips per host, peak bf16 TFLOP/s per chip.
-CHIPS = {
-    "v4": (32, 4, 275), "v5e": (16, 4, 197), "v5p": (95, 4, 459), "v6e": (32, 4, 918),
-}
+# HBM per chip (GiB), chips per host, peak bf16 TFLOP/s per chip (relight.topology's).
+_HBM_GIB = {"v4": 32, "v5e": 16, "v5p": 95, "v6e": 32}
+
+
+def _chips_table() -> dict:
+  from relight.topology import PEAK_BF16_FLOPS, TPU_KINDS
+  return {k: (hbm, TPU_KINDS[k][3], PEAK_BF16_FLOPS[k] / 1e12) for k, hbm in _HBM_GIB.items()}
+
+
+CHIPS = _chips_table()
 SLICES = (4, 8, 16, 32, 64, 128, 256, 512, 1024)
 
 
 def tpu_plan(report: dict, *, chips: int | None = None, headroom: float = 0.8) -> dict:
-  """The slice plan of a TPU-compiler report, scaled to `chips` (default: the compiled slice)."""
-  from relight.topology import parse_target
+  """The slice plan of a TPU-compiler report, scaled to `chips` (default: the compiled slice).
+
+  per_chip_batch is the report's scenes per group of `views` chips (a scene's frames split
+  over 'views'); the global batch is per_chip_batch x chips / views."""
+  from relight.topology import SHAPES_2D, SHAPES_3D, TPU_KINDS, Target, parse_target
   target = parse_target(report["target"])
   hbm, chips_per_host, _ = CHIPS[target.kind]
   chips = chips or report["chips"]
   fsdp, per_chip = report["mesh"]["fsdp"], report["per_device_batch"]
+  views = report["mesh"].get("views", 1)
+  shapes = SHAPES_3D if TPU_KINDS[target.kind][4] == 3 else SHAPES_2D
+  name = (f"{chips} x {target.kind} ({Target(target.kind, shapes[chips]).accelerator_type})" if chips in shapes
+          else f"{chips} x {target.kind}")
+  mesh = {"data": chips // (fsdp * views), "fsdp": fsdp}
+  if views > 1:
+    mesh["views"] = views
   out = {"chip": target.kind, "source": "tpu compiler", "compiled_for": report["target"], "chips": chips,
-         "slice": f"{target.kind}-{chips}", "hosts": max(1, chips // chips_per_host), "frames": report["frames"],
-         "remat": bool(report["unet_config"].get("remat")), "mesh": {"data": chips // fsdp, "fsdp": fsdp},
-         "per_chip_batch": per_chip, "global_batch": per_chip * chips, "hbm_bytes": hbm * 2 ** 30,
+         "slice": name, "hosts": max(1, chips // chips_per_host), "frames": report["frames"],
+         "remat": bool(report["unet_config"].get("remat")), "mesh": mesh, "views": views,
+         "per_chip_batch": per_chip, "scenes_per_chip": per_chip / views,
+         "global_batch": per_chip * chips // views, "hbm_bytes": hbm * 2 ** 30,
          "compile_seconds": report.get("compile_seconds")}
-  if chips % fsdp:
-    return dict(out, fits=False, reason=f"fsdp={fsdp} does not divide {chips} chips")
+  if chips % (fsdp * views):
+    return dict(out, fits=False, reason=f"fsdp={fsdp} x views={views} does not divide {chips} chips")
   if report.get("fits") is False:
     return dict(out, fits=False, per_chip_bytes=report.get("needed_bytes"),
                 reason="the TPU compiler ran out of HBM compiling the step")
   need = report["per_device_memory"]["peak_estimate_bytes"]
   out.update(per_chip_bytes=need, est_step_seconds=report.get("est_step_seconds"),
+             peak_flops_step_seconds=report.get("peak_flops_step_seconds"),
              flops_per_chip=report.get("flops_per_device"))
   if need > hbm * 2 ** 30 * headroom:
     return dict(out, fits=False, reason=f"peak {need / 2 ** 30:.1f} GiB per chip is over {headroom:.0%} "
@@ -59,17 +77,20 @@ def tpu_plan(report: dict, *, chips: int | None = None, headroom: float = 0.8) -
 
 def table(reports: list[dict], *, chips: int | None = None, headroom: float = 0.8) -> str:
   """Markdown table, one row per TPU report: stage frames, sharding, per-chip peak, fits, times."""
-  rows = ["| slice | frames | sharding | remat | scenes/chip | per-chip peak GiB | fits? | est. step s | compile s |",
-          "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+  rows = ["| slice | frames | sharding | remat | scenes/chip | per-chip peak GiB | fits? | est. step s "
+          "(compiler) | step s at bf16 peak | compile s |",
+          "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
   plans = sorted((tpu_plan(r, chips=chips, headroom=headroom) for r in reports),
-                 key=lambda q: (q["chip"], q["frames"], q["mesh"]["fsdp"], q["remat"]))
+                 key=lambda q: (q["chip"], q["frames"], q["mesh"]["fsdp"], q["views"], q["remat"]))
   fmt = lambda x, f: "-" if x is None else format(x, f)
   for q in plans:
     peak = q.get("per_chip_bytes")
-    rows.append(f"| {q['slice']} | {q['frames']} | data={q['mesh']['data']} fsdp={q['mesh']['fsdp']} | "
-                f"{'yes' if q['remat'] else 'no'} | {q['per_chip_batch']} | "
+    sharding = " ".join(f"{k}={v}" for k, v in q["mesh"].items())
+    rows.append(f"| {q['slice']} | {q['frames']} | {sharding} | "
+                f"{'yes' if q['remat'] else 'no'} | {q['scenes_per_chip']:g} | "
                 f"{fmt(peak and peak / 2 ** 30, '.2f')} | {'yes' if q['fits'] else 'no'} | "
-                f"{fmt(q.get('est_step_seconds'), '.3g')} | {fmt(q['compile_seconds'], '.0f')} |")
+                f"{fmt(q.get('est_step_seconds'), '.3g')} | {fmt(q.get('peak_flops_step_seconds'), '.3g')} | "
+                f"{fmt(q['compile_seconds'], '.0f')} |")
   return "\n".join(rows)
 
 

@@ -18,8 +18,9 @@ executes them):
      the run folder on the bucket; when the run has written run.json, delete the slice.
 
 Per-chip batch and mesh: `--report` (relight.cli size --target ...) gives the per-chip
-scenes and the fsdp factor its compile used (launch.pod_sizing checks it fits); the
-global batch is per-chip scenes x chips. Without a report, --per-chip-batch and --fsdp.
+scenes, the fsdp factor and the views split its compile used (launch.pod_sizing checks
+it fits); the global batch is per-chip scenes x chips / views. Without a report,
+--per-chip-batch, --fsdp and --views.
 
 Local mesh (n processes x m CPU devices on 127.0.0.1, for real; what the tests run):
 
@@ -60,11 +61,12 @@ class SliceJob:
   bucket: str             # gs://bucket[/prefix]: the run folder lives under it
   name: str = ""
   trainer_args: tuple = ()
-  per_chip_batch: int = 1
+  per_chip_batch: int = 1  # scenes per group of `views` chips
   fsdp: int = 1
   spot: bool = False
   runtime_version: str = ""
   poll_seconds: int = 60
+  views: int = 1           # a scene's frames split over this many chips
 
   @property
   def target(self):
@@ -119,8 +121,10 @@ def ship_commands(job: SliceJob) -> list[list[str]]:
 
 def trainer_argv(job: SliceJob) -> list[str]:
   """What every worker runs: the trainer, with this slice's batch and mesh bound."""
-  batch = job.per_chip_batch * job.target.chips
+  batch = job.per_chip_batch * job.target.chips // job.views
   bindings = [f"train.batch_size = {batch}", f"train.fsdp = {job.fsdp}"]
+  if job.views > 1:
+    bindings.append(f"train.views = {job.views}")
   args = list(job.trainer_args)
   if "--gin_bindings" in args:  # ours go last: gin lets the later binding win
     i = args.index("--gin_bindings") + 1
@@ -171,8 +175,9 @@ def command_set(job: SliceJob) -> list[tuple[str, list[str]]]:
 def print_dry_run(job: SliceJob, out=sys.stdout) -> None:
   t = job.target
   print(f"# {t.accelerator_type} ({t.topology}: {t.chips} chips, {t.hosts} hosts); "
-        f"global batch {job.per_chip_batch * t.chips} scenes ({job.per_chip_batch} per chip), "
-        f"mesh data={t.chips // job.fsdp} fsdp={job.fsdp}; run folder {job.bucket} -> {job.run_dir}", file=out)
+        f"global batch {job.per_chip_batch * t.chips // job.views} scenes ({job.per_chip_batch / job.views:g} per chip), "
+        f"mesh data={t.chips // (job.fsdp * job.views)} fsdp={job.fsdp}"
+        + (f" views={job.views}" if job.views > 1 else "") + f"; run folder {job.bucket} -> {job.run_dir}", file=out)
   for k, (what, argv) in enumerate(command_set(job), 1):
     print(f"# {k}. {what}", file=out)
     print(shlex.join(argv), file=out)
@@ -234,8 +239,8 @@ def _run_slice(job: SliceJob) -> int:
       _check(delete_command(job))
 
 
-def plan_from_report(path: str, topology: str) -> tuple[int, int]:
-  """(per-chip batch, fsdp) of a TPU sizing report, after checking it applies and fits."""
+def plan_from_report(path: str, topology: str) -> tuple[int, int, int]:
+  """(per-chip batch, fsdp, views) of a TPU sizing report, after checking it applies and fits."""
   from launch import pod_sizing
   from relight.topology import parse_target
   from eval.errors import InputError
@@ -252,7 +257,7 @@ def plan_from_report(path: str, topology: str) -> tuple[int, int]:
   plan = pod_sizing.plan(report, chips=target.chips)
   if not plan["fits"]:
     raise InputError(path, f"the sized step does not fit a {target.kind} chip: {plan['reason']}")
-  return plan["per_chip_batch"], plan["mesh"]["fsdp"]
+  return plan["per_chip_batch"], plan["mesh"]["fsdp"], plan["views"]
 
 
 # ----------------------------------------------------------------------------- local mesh
@@ -350,6 +355,7 @@ def main(argv=None) -> int:
   p.add_argument("--report", help="TPU sizing report (relight.cli size --target): per-chip batch and fsdp")
   p.add_argument("--per-chip-batch", type=int, default=1)
   p.add_argument("--fsdp", type=int, default=1)
+  p.add_argument("--views", type=int, default=1, help="split each scene's frames over this many chips")
   p.add_argument("--spot", action="store_true", help="spot capacity (preemptible)")
   p.add_argument("--runtime-version", default="")
   p.add_argument("--poll-seconds", type=int, default=60, help="--run: seconds between state polls")
@@ -388,15 +394,17 @@ def _main_slice(p, a, trainer_args) -> int:
   try:
     from relight.topology import parse_target
     target = parse_target(a.topology)
-    batch, fsdp = plan_from_report(a.report, a.topology) if a.report else (a.per_chip_batch, a.fsdp)
+    batch, fsdp, views = (plan_from_report(a.report, a.topology) if a.report
+                          else (a.per_chip_batch, a.fsdp, a.views))
   except (ValueError, InputError) as err:
     print(f"error: {err}", file=sys.stderr)
     return 2
-  if target.chips % fsdp:
-    print(f"error: fsdp={fsdp} does not divide the {target.chips} chips of {a.topology}", file=sys.stderr)
+  if fsdp < 1 or views < 1 or target.chips % (fsdp * views):
+    print(f"error: fsdp={fsdp} x views={views} does not divide the {target.chips} chips of {a.topology}",
+          file=sys.stderr)
     return 2
   job = SliceJob(a.topology, a.zone, a.project, a.bucket.rstrip("/"), a.name, tuple(trainer_args), batch, fsdp,
-                 a.spot, a.runtime_version, a.poll_seconds)
+                 a.spot, a.runtime_version, a.poll_seconds, views)
   if a.run:
     return run_slice(job)
   print_dry_run(job)

@@ -60,10 +60,17 @@ def test_dry_run_command_set_for_v5p_64(tmp_path):
   assert "32 chips, 8 hosts" in proc.stdout and "mesh data=16 fsdp=2" in proc.stdout
 
 
-def test_spot_and_accelerator_from_topology_name(tmp_path):
-  proc = dry_run(tmp_path, "--spot", "--name", "job1")
+def test_spot_and_accelerator_from_topology_name_and_a_views_split(tmp_path):
+  # A report whose compile split each scene's frames over 2 chips: the trainer gets the
+  # same split, and the global batch is 2 scenes per 2 chips x 32 chips.
+  split = dict(TPU_REPORT, mesh={"data": 1, "fsdp": 2, "views": 2})
+  proc = dry_run(tmp_path, "--spot", "--name", "job1", report=split)
+  assert proc.returncode == 0, proc.stderr
   create = commands(proc.stdout)[0]
   assert "--spot" in create and create[5] == "job1"
+  start = next(c for c in commands(proc.stdout) if any("nohup" in a for a in c))
+  assert "train.batch_size = 32" in " ".join(start) and "train.views = 2" in " ".join(start)
+  assert "mesh data=8 fsdp=2 views=2" in proc.stdout
 
 
 @pytest.mark.parametrize("report, message", [
@@ -100,7 +107,7 @@ def test_local_commands_name_every_process():
 def test_pod_sizing_reads_a_tpu_report_as_it_is():
   from launch import pod_sizing
   q = pod_sizing.plan(TPU_REPORT, chips=64)  # the compiled slice's per-chip figures, 64 chips
-  assert q["source"] == "tpu compiler" and q["fits"] and q["slice"] == "v5p-64"
+  assert q["source"] == "tpu compiler" and q["fits"] and q["slice"] == "64 x v5p (v5p-128)"  # gcloud counts cores
   assert q["mesh"] == {"data": 32, "fsdp": 2} and q["global_batch"] == 128 and q["hosts"] == 16
   assert q["per_chip_bytes"] == 30 * 2 ** 30 and q["est_step_seconds"] == 1.5
   # 30 GiB is over 80% of a v5e chip's 16 GiB: the same step sized on v5e would not fit.
@@ -109,8 +116,16 @@ def test_pod_sizing_reads_a_tpu_report_as_it_is():
   oom = pod_sizing.plan(dict(TPU_REPORT, fits=False, needed_bytes=40 * 2 ** 30, per_device_memory=None))
   assert not oom["fits"] and "ran out of HBM" in oom["reason"]
   rows = pod_sizing.table([TPU_REPORT, dict(TPU_REPORT, frames=8)], chips=64).splitlines()
-  assert rows[2].startswith("| v5p-64 | 8 | data=32 fsdp=2 | yes | 2 | 30.00 | yes | 1.5 | 778 |")
-  assert rows[3].startswith("| v5p-64 | 64 |")
+  assert rows[2].startswith("| 64 x v5p (v5p-128) | 8 | data=32 fsdp=2 | yes | 2 | 30.00 | yes | 1.5 | - | 778 |")
+  assert rows[3].startswith("| 64 x v5p (v5p-128) | 64 |")
+  # A scene's frames split over 2 chips ('views'): half a scene per chip, half the global batch.
+  split = pod_sizing.plan(dict(TPU_REPORT, mesh={"data": 1, "fsdp": 2, "views": 2}, peak_flops_step_seconds=0.5),
+                          chips=64)
+  assert split["mesh"] == {"data": 16, "fsdp": 2, "views": 2} and split["views"] == 2
+  assert split["global_batch"] == 64 and split["scenes_per_chip"] == 1
+  row = pod_sizing.table([dict(TPU_REPORT, mesh={"data": 1, "fsdp": 2, "views": 2}, peak_flops_step_seconds=0.5)],
+                         chips=64).splitlines()[2]
+  assert row.startswith("| 64 x v5p (v5p-128) | 64 | data=16 fsdp=2 views=2 | yes | 1 | 30.00 | yes | 1.5 | 0.5 |")
 
 
 FAKE_GCLOUD = r'''#!/usr/bin/env python3

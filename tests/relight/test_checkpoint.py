@@ -1,7 +1,7 @@
-"""Checkpoints of a real run (the real UNet and VAE, tiny): kill -9 then resume
-continues identically; SIGTERM writes a checkpoint (with the data-iterator state)
-and exits, and the run resumes in a process with fewer devices (its own resume path,
-re-laid out on the smaller mesh) and trains as the uninterrupted run did."""
+"""Checkpoints of a real run (the real UNet and VAE, tiny): SIGTERM writes a checkpoint
+(with the data-iterator state) and exits; the run resumes in a process with fewer devices
+(its own resume path, re-laid out on the smaller mesh), survives a kill -9 there, and
+resumed again trains as the uninterrupted run did."""
 import json
 import os
 import re
@@ -62,36 +62,11 @@ def uninterrupted(dataset, tmp_path_factory):
   return reference, ref
 
 
-def test_resume_after_kill9_continues_identically(dataset, uninterrupted, tmp_path):
-  reference, ref = uninterrupted
-
-  out = tmp_path / "killed"
-  proc = launch(out, dataset, delay="0.15")
-  wait_for_rows(proc, out, 7)
-  proc.send_signal(signal.SIGKILL)
-  proc.wait()
-  assert proc.returncode == -signal.SIGKILL
-  assert not (out / "run.json").exists()  # really interrupted
-  killed_at = len((out / "loss.csv").read_text().splitlines()) - 1
-  assert 7 <= killed_at < TOTAL
-
-  proc = launch(out, dataset)
-  _, err = proc.communicate(timeout=300)
-  assert proc.returncode == 0, err[-3000:]
-  resumed_from = int(re.search(r"resumed from step (\d+)", err).group(1))
-  assert 2 <= resumed_from <= killed_at
-  np.testing.assert_allclose(relight_tiny.read_losses(out), relight_tiny.read_losses(reference), rtol=1e-6)
-  got, record = relight_tiny.final_params(out, like=ref["state"])
-  assert record["stage"] == 2
-  want = jax.device_get(ref["state"])
-  for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
-    np.testing.assert_allclose(a, np.asarray(b), rtol=1e-6, atol=1e-7)
-
-
-def test_sigterm_writes_a_checkpoint_exits_and_resumes_on_another_device_count(dataset, uninterrupted, tmp_path):
+def test_sigterm_checkpoints_then_kill9_and_resume_on_another_device_count(dataset, uninterrupted, tmp_path):
   """SIGTERM on 2 devices: a checkpoint with the data-iterator state, exit 0. The same folder
   resumed by the train CLI in a process with 1 device (its own resume path, re-laid out on
-  the smaller mesh) trains to the last step as the uninterrupted 2-device run did."""
+  the smaller mesh) is killed with kill -9 mid-way; resumed once more, it trains to the last
+  step as the uninterrupted 2-device run did."""
   out = tmp_path / "term"
   all_devices = dict(LONG, num_devices=None)  # the mesh is every device the process has
   proc = launch(out, dataset, delay="0.15", devices=2, run=all_devices)
@@ -100,7 +75,7 @@ def test_sigterm_writes_a_checkpoint_exits_and_resumes_on_another_device_count(d
   _, err = proc.communicate(timeout=120)
   assert proc.returncode == 0, err[-3000:]
   step = int(re.search(r"SIGTERM: wrote checkpoint at step (\d+)", err).group(1))
-  assert 5 <= step < TOTAL
+  assert 5 <= step < TOTAL - 4
   summary = json.loads((out / "run.json").read_text())
   assert summary["stopped"] == "SIGTERM" and summary["mesh"] == {"data": 2, "fsdp": 1}
   state, record = relight_tiny.final_params(out)
@@ -109,15 +84,27 @@ def test_sigterm_writes_a_checkpoint_exits_and_resumes_on_another_device_count(d
   assert (record["data"]["epoch"], record["data"]["position"]) == divmod(8 * step, 3)
   assert record["stage"] == (0 if step <= 2 else 1)
 
+  # Resumed on 1 device, then kill -9: no exit path runs, nothing is written at the kill.
+  proc = launch(out, dataset, delay="0.15", devices=1, run=all_devices)
+  wait_for_rows(proc, out, step + 3)
+  proc.send_signal(signal.SIGKILL)
+  _, err = proc.communicate(timeout=60)
+  assert proc.returncode == -signal.SIGKILL
+  assert f"resumed from step {step} (stage {record['stage']}) on a mesh of {{'data': 1, 'fsdp': 1}}" in err
+  killed_at = len((out / "loss.csv").read_text().splitlines()) - 1
+  assert step + 3 <= killed_at < TOTAL
+  assert json.loads((out / "run.json").read_text())["stopped"] == "SIGTERM"  # still the first run's
+
   proc = launch(out, dataset, devices=1, run=all_devices)
   _, err = proc.communicate(timeout=300)
   assert proc.returncode == 0, err[-3000:]
-  assert f"resumed from step {step} (stage {record['stage']}) on a mesh of {{'data': 1, 'fsdp': 1}}" in err
+  resumed_from = int(re.search(r"resumed from step (\d+)", err).group(1))
+  assert step <= resumed_from <= killed_at
   summary = json.loads((out / "run.json").read_text())
   assert summary["stopped"] is None and summary["step"] == TOTAL and summary["mesh"] == {"data": 1, "fsdp": 1}
   state, record = relight_tiny.final_params(out)
   assert int(state["step"]) == TOTAL and record["stage"] == 2
-  assert [s for s, _ in relight_tiny.read_losses(out)] == list(range(1, TOTAL + 1))
+  assert [s for s, _ in relight_tiny.read_losses(out)] == list(range(1, TOTAL + 1))  # each step once
   leaves = [np.asarray(x) for x in jax.tree.leaves(state)]
   assert all(np.all(np.isfinite(x)) for x in leaves if np.issubdtype(x.dtype, np.inexact))
   reference, ref = uninterrupted  # same losses and training; sums ordered by another mesh

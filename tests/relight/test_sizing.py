@@ -18,11 +18,16 @@ def brute_force_param_count(config):
   return sum(x.size for x in jax.tree.leaves(nnx.state(model, nnx.Param)))
 
 
-@pytest.mark.slow  # one compile of the tiny UNet train step on 8 devices (~1-2 min CPU)
+# relight_tiny's one-level UNet (a fast compile), 64 wide so that its 3x3 kernels (36,864
+# weights) are over MIN_FSDP_SIZE and FSDP splits them; attention left to the target.
+TPU_UNET = {"channels": [64], "attention_levels": [True], "head_dim": 16, "norm_groups": 8, "context_dim": 16}
+
+
+@pytest.mark.slow  # one compile of a one-level UNet's train step on 8 CPU devices
 def test_tiny_sizing_report_on_8_devices():
-  report = sizing.size_step(config="tiny", frames=2, image_size=32)
+  report = sizing.size_step(config="tiny", frames=2, image_size=32, unet_fields=TPU_UNET)
   assert report["devices"] == 8 and report["mesh"] == {"data": 8, "fsdp": 1}
-  assert report["unet_params"] == brute_force_param_count(unet.UNetConfig())
+  assert report["unet_params"] == brute_force_param_count(sizing.unet_config("tiny", fields=TPU_UNET))
   m = report["per_device_memory"]
   # Replicated data parallelism: every device holds params + EMA + Adam mu, nu.
   assert m["argument_size_in_bytes"] >= 16 * report["unet_params"]
@@ -30,7 +35,7 @@ def test_tiny_sizing_report_on_8_devices():
   assert m["temp_size_in_bytes"] > 0
   assert math.isfinite(report["flops_per_step"]) and report["flops_per_step"] > 0
   # FLOPs of a step grow with the views per scene (lowered module, no compile).
-  more = sizing.size_step(config="tiny", frames=8, image_size=32, compile=False)
+  more = sizing.size_step(config="tiny", frames=8, image_size=32, compile=False, unet_fields=TPU_UNET)
   ratio = more["flops_per_step_unpartitioned"] / report["flops_per_step_unpartitioned"]
   assert 3.0 < ratio < 5.0, ratio
   assert "FLOPs/step" in sizing.summary(report)
@@ -68,9 +73,6 @@ def test_bad_target_is_refused_with_the_names_that_work(name):
     sizing.parse_target(name)
 
 
-# relight_tiny's one-level UNet (a fast compile), 64 wide so that its 3x3 kernels (36,864
-# weights) are over MIN_FSDP_SIZE and FSDP splits them; attention left to the target.
-TPU_UNET = {"channels": [64], "attention_levels": [True], "head_dim": 16, "norm_groups": 8, "context_dim": 16}
 
 
 @pytest.mark.slow  # one TPU compile of a one-level UNet's train step (~30 s of CPU)
