@@ -66,9 +66,11 @@ def tpu_plan(report: dict, *, chips: int | None = None, headroom: float = 0.8) -
     return dict(out, fits=False, per_chip_bytes=report.get("needed_bytes"),
                 reason="the TPU compiler ran out of HBM compiling the step")
   need = report["per_device_memory"]["peak_estimate_bytes"]
+  from relight.topology import roofline_seconds
+  flops, moved = report.get("flops_per_device"), report.get("bytes_accessed_per_device")
+  roofline = roofline_seconds(target.kind, flops, moved) if flops and moved else None
   out.update(per_chip_bytes=need, est_step_seconds=report.get("est_step_seconds"),
-             peak_flops_step_seconds=report.get("peak_flops_step_seconds"),
-             flops_per_chip=report.get("flops_per_device"))
+             roofline_step_seconds=roofline, flops_per_chip=flops)
   if need > hbm * 2 ** 30 * headroom:
     return dict(out, fits=False, reason=f"peak {need / 2 ** 30:.1f} GiB per chip is over {headroom:.0%} "
                                         f"of the chip's {hbm} GiB")
@@ -78,7 +80,7 @@ def tpu_plan(report: dict, *, chips: int | None = None, headroom: float = 0.8) -
 def table(reports: list[dict], *, chips: int | None = None, headroom: float = 0.8) -> str:
   """Markdown table, one row per TPU report: stage frames, sharding, per-chip peak, fits, times."""
   rows = ["| slice | frames | sharding | remat | scenes/chip | per-chip peak GiB | fits? | est. step s "
-          "(compiler) | step s at bf16 peak | compile s |",
+          "(compiler) | roofline step s | compile s |",
           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
   plans = sorted((tpu_plan(r, chips=chips, headroom=headroom) for r in reports),
                  key=lambda q: (q["chip"], q["frames"], q["mesh"]["fsdp"], q["views"], q["remat"]))
@@ -89,7 +91,7 @@ def table(reports: list[dict], *, chips: int | None = None, headroom: float = 0.
     rows.append(f"| {q['slice']} | {q['frames']} | {sharding} | "
                 f"{'yes' if q['remat'] else 'no'} | {q['scenes_per_chip']:g} | "
                 f"{fmt(peak and peak / 2 ** 30, '.2f')} | {'yes' if q['fits'] else 'no'} | "
-                f"{fmt(q.get('est_step_seconds'), '.3g')} | {fmt(q.get('peak_flops_step_seconds'), '.3g')} | "
+                f"{fmt(q.get('est_step_seconds'), '.3g')} | {fmt(q.get('roofline_step_seconds'), '.3g')} | "
                 f"{fmt(q['compile_seconds'], '.0f')} |")
   return "\n".join(rows)
 

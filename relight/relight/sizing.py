@@ -49,7 +49,7 @@ from relight import schedule as schedule_lib
 from relight import train as train_lib
 from relight import unet as unet_lib
 from relight import vae as vae_lib
-from relight.topology import PEAK_BF16_FLOPS, Target, parse_target  # noqa: F401  (sizing's names for them)
+from relight.topology import PEAK_BF16_FLOPS, Target, parse_target, roofline_seconds  # noqa: F401  (sizing's names for them)
 
 PAPER_GIN = train_lib.GIN_DIR / "paper.gin"  # the paper's settings: the one place they are written
 TINY = {"image_size": 32, "frames": 4, "compute_dtype": "float32"}  # UNetConfig / VAEConfig defaults
@@ -200,8 +200,9 @@ def size_step(*, config: str = "paper", fsdp: int = 1, frames: int | None = None
   report["flops_per_step_unpartitioned"] = float(_first(lowered.cost_analysis()).get("flops", float("nan")))
   if compile:
     report.update(_compiled_analyses(lowered, report["devices"]))
-    if tpu and report.get("flops_per_device"):  # the compute-bound floor of the step time
-      report["peak_flops_step_seconds"] = report["flops_per_device"] / PEAK_BF16_FLOPS[tpu.kind]
+    if tpu and report.get("flops_per_device"):  # the step time's floor on the chip
+      report["roofline_step_seconds"] = roofline_seconds(tpu.kind, report["flops_per_device"],
+                                                         report["bytes_accessed_per_device"])
   return report
 
 
@@ -230,7 +231,8 @@ def _compiled_analyses(lowered, devices: int) -> dict:
   out["flops_per_step"] = flops * devices
   out["bytes_accessed_per_device"] = float(cost.get("bytes accessed", float("nan")))
   if "optimal_seconds" in cost:  # TPU: the compiler's estimate of one step
-    # -1 where its cost model does not cover the program (seen with a 'views' axis).
+    # -1 where its cost model does not cover the program (seen with a 'views' axis, and
+    # with the paper step split 64 ways over 'fsdp').
     est = float(cost["optimal_seconds"])
     out["est_step_seconds"] = est if est >= 0 else None
   # Pallas/Mosaic kernels (splash attention) in the program: what a TPU run executes.
@@ -282,8 +284,8 @@ def summary(report: dict) -> str:
     m = report["per_device_memory"]
     est = (f"; est. step {report['est_step_seconds']:.3g} s" if report.get("est_step_seconds") is not None
            else "; est. step n/a (no compiler estimate)" if "est_step_seconds" in report else "")
-    if "peak_flops_step_seconds" in report:
-      est += f" (FLOPs at peak {report['peak_flops_step_seconds']:.3g} s)"
+    if "roofline_step_seconds" in report:
+      est += f" (roofline {report['roofline_step_seconds']:.3g} s)"
     lines.append(f"FLOPs/step {report['flops_per_step']:.3e} ({report['flops_per_device']:.3e} per device); "
                  f"per-device memory: args {gib(m['argument_size_in_bytes'])}, temps {gib(m['temp_size_in_bytes'])}, "
                  f"peak ~{gib(m['peak_estimate_bytes'])}{est}; compile {report['compile_seconds']} s")

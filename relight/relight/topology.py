@@ -17,6 +17,14 @@ TPU_KINDS = {
 # Peak dense bf16 FLOP/s of one chip (Google Cloud's TPU system-architecture pages): the
 # compute-bound floor of a step's time, FLOPs per chip / peak, where the compiler gives none.
 PEAK_BF16_FLOPS = {"v4": 275e12, "v5p": 459e12, "v5e": 197e12, "v6e": 918e12}
+# HBM bandwidth of one chip, bytes/s (same pages): the memory-bound floor, bytes accessed / bandwidth.
+HBM_BYTES_PER_SECOND = {"v4": 1200e9, "v5p": 2765e9, "v5e": 819e9, "v6e": 1640e9}
+
+
+def roofline_seconds(kind: str, flops: float, bytes_accessed: float) -> float:
+  """A step's floor on one chip of `kind`: the slower of its FLOPs at the bf16 peak and its
+  bytes at the HBM bandwidth (the compiler's per-chip counts; collectives not included)."""
+  return max(flops / PEAK_BF16_FLOPS[kind], bytes_accessed / HBM_BYTES_PER_SECOND[kind])
 # The usual slice shapes by chip count (3-D tori for v4/v5p, 2-D for v5e/v6e).
 SHAPES_3D = {4: "2x2x1", 8: "2x2x2", 16: "2x2x4", 32: "2x4x4", 64: "4x4x4", 128: "4x4x8",
              256: "4x8x8", 512: "8x8x8", 1024: "8x8x16", 2048: "8x16x16", 4096: "16x16x16"}

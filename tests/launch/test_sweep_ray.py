@@ -53,8 +53,10 @@ def toy(root: Path, seed: int) -> Path:
 
 def sweep_argv(out: Path, scenes, variants=(VARIANT,)) -> list[str]:
   # Each job asks for both CPUs, so jobs run one at a time and share compilations.
+  # Each asks for 0.5 GB (what a 16 px job uses, with room): Ray counts the memory free when
+  # the cluster starts, which other work on the box (a compile, the parallel tests) lowers.
   return [sys.executable, "-m", "launch.sweep", "--backend", "ray", "--num_cpus", "2", "--cpus_per_job", "2",
-          "--retries", "1",
+          "--memory_per_job_gb", "0.5", "--retries", "1",
           "--scenes", *map(str, scenes), "--variants", *variants, "--out", str(out),
           "--gin_configs", *GIN, "--gin_bindings", *TINY]
 
@@ -186,7 +188,8 @@ def test_address_joins_an_existing_cluster(tmp_path):
   try:
     scene = toy(tmp_path / "s", 0)
     argv = [sys.executable, "-m", "launch.sweep", "--backend", "ray", "--address", f"127.0.0.1:{port}",
-            "--scenes", str(scene), "--variants", "nearest_view", "--out", str(tmp_path / "sweep")]
+            "--memory_per_job_gb", "0.5", "--scenes", str(scene), "--variants", "nearest_view",
+            "--out", str(tmp_path / "sweep")]
     _wait_for_port(port, head)
     for _ in range(4):  # the GCS listens before the head node has registered: a join may come too early
       proc = subprocess.run(argv, capture_output=True, text=True, timeout=300, env=env)

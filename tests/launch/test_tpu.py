@@ -119,13 +119,17 @@ def test_pod_sizing_reads_a_tpu_report_as_it_is():
   assert rows[2].startswith("| 64 x v5p (v5p-128) | 8 | data=32 fsdp=2 | yes | 2 | 30.00 | yes | 1.5 | - | 778 |")
   assert rows[3].startswith("| 64 x v5p (v5p-128) | 64 |")
   # A scene's frames split over 2 chips ('views'): half a scene per chip, half the global batch.
-  split = pod_sizing.plan(dict(TPU_REPORT, mesh={"data": 1, "fsdp": 2, "views": 2}, peak_flops_step_seconds=0.5),
-                          chips=64)
+  # The roofline: 1.5e14 FLOPs at v5p's 459 TFLOP/s (0.327 s) against 2.765e12 bytes at its
+  # 2,765 GB/s HBM (1 s): memory-bound, 1 s.
+  split_report = dict(TPU_REPORT, mesh={"data": 1, "fsdp": 2, "views": 2}, bytes_accessed_per_device=2.765e12)
+  split = pod_sizing.plan(split_report, chips=64)
   assert split["mesh"] == {"data": 16, "fsdp": 2, "views": 2} and split["views"] == 2
   assert split["global_batch"] == 64 and split["scenes_per_chip"] == 1
-  row = pod_sizing.table([dict(TPU_REPORT, mesh={"data": 1, "fsdp": 2, "views": 2}, peak_flops_step_seconds=0.5)],
-                         chips=64).splitlines()[2]
-  assert row.startswith("| 64 x v5p (v5p-128) | 64 | data=16 fsdp=2 views=2 | yes | 1 | 30.00 | yes | 1.5 | 0.5 |")
+  assert split["roofline_step_seconds"] == pytest.approx(1.0)
+  assert pod_sizing.plan(dict(split_report, bytes_accessed_per_device=1e9))["roofline_step_seconds"] == (
+      pytest.approx(1.5e14 / 459e12))  # compute-bound
+  row = pod_sizing.table([split_report], chips=64).splitlines()[2]
+  assert row.startswith("| 64 x v5p (v5p-128) | 64 | data=16 fsdp=2 views=2 | yes | 1 | 30.00 | yes | 1.5 | 1 |")
 
 
 FAKE_GCLOUD = r'''#!/usr/bin/env python3

@@ -96,9 +96,11 @@ def test_tiny_step_compiled_by_the_tpu_compiler_with_fsdp_and_views(tmp_path, ca
   # The kernels follow the target, not this CPU host: splash attention is in the program.
   assert report["attention_impl"] == "splash" and report["mosaic_kernels"] >= 1
   assert report["fits"] and report["compile_seconds"] > 0
-  # The compiler's cost model gives -1 (reported as None) with the 'views' collectives.
+  # The compiler's cost model may give -1 (reported as None), as it does with the 'views' collectives.
   assert report["est_step_seconds"] is None or report["est_step_seconds"] > 0
-  assert report["peak_flops_step_seconds"] == report["flops_per_device"] / 459e12  # v5p's bf16 peak
+  # The floor: FLOPs at v5p's bf16 peak or bytes at its HBM bandwidth, whichever is slower.
+  assert report["roofline_step_seconds"] == max(report["flops_per_device"] / 459e12,
+                                                report["bytes_accessed_per_device"] / 2765e9)
   assert report["flops_per_device"] > 0
   m = report["per_device_memory"]
   assert m["temp_size_in_bytes"] > 0 and m["peak_estimate_bytes"] >= m["argument_size_in_bytes"]
