@@ -59,16 +59,14 @@ def make_mesh(num_devices: int | None = None, fsdp: int = 1, devices=None, views
     raise ValueError(f"fsdp={fsdp} must divide the number of devices ({num_devices})")
   if views < 1 or num_devices % (fsdp * views):
     raise ValueError(f"fsdp={fsdp} x views={views} must divide the number of devices ({num_devices})")
-  if views == 1:
-    grid = np.array(devices[:num_devices], dtype=object).reshape(num_devices // fsdp, fsdp)
-    return Mesh(grid, BATCH_AXES)
-  grid = np.array(devices[:num_devices], dtype=object).reshape(num_devices // (fsdp * views), fsdp, views)
-  return Mesh(grid, BATCH_AXES + (VIEWS_AXIS,))
+  split = (views,) if views > 1 else ()  # no 'views' axis unless the views are split
+  grid = np.array(devices[:num_devices], dtype=object).reshape(num_devices // (fsdp * views), fsdp, *split)
+  return Mesh(grid, BATCH_AXES + (VIEWS_AXIS,) * len(split))
 
 
 def views_parallelism(mesh) -> int:
   """How many ways a scene's views are split (1 without a 'views' axis)."""
-  return mesh.shape[VIEWS_AXIS] if VIEWS_AXIS in mesh.axis_names else 1
+  return mesh.shape[VIEWS_AXIS] if VIEWS_AXIS in (mesh.axis_names or ()) else 1
 
 
 def batch_parallelism(mesh: Mesh) -> int:

@@ -118,9 +118,7 @@ def splash_fits(lq: int, lk: int, views: int = 1) -> bool:
 def _context_views() -> int:
   """How many ways the context mesh splits a scene's views (1 without a 'views' axis)."""
   from eval import sharding as sharding_lib
-  mesh = jax.sharding.get_abstract_mesh()
-  names = mesh.axis_names or ()
-  return mesh.shape[sharding_lib.VIEWS_AXIS] if sharding_lib.VIEWS_AXIS in names else 1
+  return sharding_lib.views_parallelism(jax.sharding.get_abstract_mesh())
 
 
 def splash_attention(q, k, v, *, kv_lengths=None, block=512, interpret=False):
