@@ -410,6 +410,8 @@ def main(argv=None) -> int:
   p.add_argument("--image_set", default=None)
   p.add_argument("--protocol", choices=sorted(PROTOCOL_GIN), default="full")
   p.add_argument("--turntable", default=None, metavar="METHOD", help="render this method's turntable video")
+  p.add_argument("--turntable_frames", type=int, default=Settings.turntable_frames,
+                 help="frames of that turntable video")
   p.add_argument("--shard", type=int, default=0)
   p.add_argument("--num-shards", type=int, default=1)
   p.add_argument("--combine", action="store_true", help="only tabulate finished jobs")
@@ -419,8 +421,9 @@ def main(argv=None) -> int:
     if args.combine:
       combine(args.out)  # eval prints the table
       return 0
+    check_turntable_frames(args.turntable_frames)
     settings = Settings(args.out, tuple(map(str, args.gin_configs)), tuple(args.gin_bindings), args.protocol,
-                        args.turntable)
+                        args.turntable, args.turntable_frames)
     check_gin_files(settings.base_configs)
     jobs = plan(check_scenes(args.scenes), args.variants, args.seeds, args.image_set)
     jobs = shard(jobs, args.shard, args.num_shards)
@@ -428,6 +431,11 @@ def main(argv=None) -> int:
     print(f"error: {e}", file=sys.stderr)
     return BAD_INPUT
   return run_sweep(jobs, settings, args)
+
+
+def check_turntable_frames(frames: int) -> None:
+  if frames < 2:
+    raise InputError("--turntable_frames", f"a turntable video needs at least 2 frames, got {frames}")
 
 
 def check_gin_files(paths) -> None:

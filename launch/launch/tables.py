@@ -141,12 +141,15 @@ def main(argv=None) -> int:
   p.add_argument("--protocol", choices=sorted(sweep.PROTOCOL_GIN), default="full")
   p.add_argument("--turntable", default=None, metavar="METHOD",
                  help="method whose turntable the report shows (default: ours / shading emb.)")
+  p.add_argument("--turntable_frames", type=int, default=sweep.Settings.turntable_frames,
+                 help="frames of that turntable video")
   sweep.add_backend_args(p)
   args = p.parse_args(argv)
   args.shard, args.num_shards = 0, 1
   try:
     if any(n < 1 for n in args.group_sizes):
       raise InputError("--group_sizes", f"N must be >= 1, got {args.group_sizes}")
+    sweep.check_turntable_frames(args.turntable_frames)
     sweep.check_gin_files(args.gin_configs)
     jobs = plan_table(args.table, sweep.check_scenes(args.scenes), args.seeds, args.checkpoint,
                       args.relight_steps, tuple(args.group_sizes))
@@ -156,7 +159,7 @@ def main(argv=None) -> int:
     return sweep.BAD_INPUT
   turntable = args.turntable or next(j.label for j in jobs if j.variant == "full")
   settings = sweep.Settings(args.out, tuple(map(str, args.gin_configs)), tuple(args.gin_bindings),
-                            args.protocol, turntable)
+                            args.protocol, turntable, args.turntable_frames)
   claims = lambda results: [claims_markdown(args.table, results, tuple(args.group_sizes))]  # noqa: E731
   code = sweep.run_sweep(jobs, settings, args, title=f"Table {args.table}", annotate=claims,
                          notes=[f"Table {args.table}; seeds {args.seeds}; relighting model {args.checkpoint}"])

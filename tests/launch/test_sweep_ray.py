@@ -67,28 +67,29 @@ def starts(job_folder: Path) -> int:
 
 
 def test_a_corrupt_scene_fails_alone_and_is_reported(tmp_path):
+  # The floor's jobs (no training: this test is about the sweep's failure handling; trained
+  # jobs go through Ray in the kill -9 test) read every training image, as training does.
   good_a, good_b = toy(tmp_path / "a_good", 0), toy(tmp_path / "c_good", 1)
   corrupt = toy(tmp_path / "b_corrupt", 2)
   (corrupt / "images" / "train_001.png").write_bytes(b"not a png")
   out = tmp_path / "sweep"
-  proc = subprocess.run(sweep_argv(out, [good_a, corrupt, good_b], (VARIANT, "nearest_view")),
+  proc = subprocess.run(sweep_argv(out, [good_a, corrupt, good_b], ("nearest_view",)),
                         capture_output=True, text=True, timeout=600)
   log = proc.stdout + proc.stderr
   assert proc.returncode == 1, log[-3000:]
   status = json.loads((out / "sweep_status.json").read_text())["jobs"]
-  good = [f"{s}/{v}-s0" for s in ("a_good", "c_good") for v in (VARIANT, "nearest_view")]
-  assert all(status[n]["state"] == "done" for n in good), status
-  for name in (f"b_corrupt/{VARIANT}-s0", "b_corrupt/nearest_view-s0"):
-    assert status[name]["state"] == "failed"
-    assert "train_001.png" in status[name]["error"]
-    assert status[name]["attempts"] == 1  # bad input: not retried
-    assert starts(out / name) == 1
-  assert f"FAILED b_corrupt/{VARIANT}-s0" in proc.stderr and "train_001.png: cannot open image" in proc.stderr
-  assert "2 failed" in proc.stdout and "Traceback" not in log
+  assert all(status[f"{s}/nearest_view-s0"]["state"] == "done" for s in ("a_good", "c_good")), status
+  name = "b_corrupt/nearest_view-s0"
+  assert status[name]["state"] == "failed"
+  assert "train_001.png" in status[name]["error"]
+  assert status[name]["attempts"] == 1  # bad input: not retried
+  assert starts(out / name) == 1
+  assert f"FAILED {name}" in proc.stderr and "train_001.png: cannot open image" in proc.stderr
+  assert "1 failed" in proc.stdout and "Traceback" not in log
   table = (out / "tables" / "table.md").read_text()
-  assert f"| a_good | {VARIANT} |" in table and "| c_good | nearest_view |" in table and "b_corrupt" not in table
+  assert "| a_good | nearest_view |" in table and "| c_good | nearest_view |" in table and "b_corrupt" not in table
   report = (out / "tables" / "report.html").read_text()
-  assert "Failed jobs" in report and f"b_corrupt/{VARIANT}-s0" in report
+  assert "Failed jobs" in report and name in report
 
 
 def _descendants(pid: int) -> list[psutil.Process]:

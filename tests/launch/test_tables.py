@@ -49,6 +49,11 @@ def test_a_scene_without_the_needed_set_is_refused_first(tmp_path):
   assert "Traceback" not in proc.stderr and not out.exists()
 
 
+def test_a_turntable_of_one_frame_is_refused(tmp_path, capsys):
+  assert tables.main(["--table", "1", "--out", str(tmp_path / "t"), "--turntable_frames", "1"]) == sweep.BAD_INPUT
+  assert "--turntable_frames" in capsys.readouterr().err and not (tmp_path / "t").exists()
+
+
 def test_claims_say_which_orderings_hold():
   res = {"scene": {"name": "a", "material_class": "shiny"}, "protocol": {"name": "full"},
          "methods": {"shading emb. (relit_perturbed)": {"mean": {"psnr": 20.0}},
@@ -69,7 +74,8 @@ def test_tiny_table_1_end_to_end(tmp_path):
                         extra_sets=("relit_gt", "relit_perturbed"))
   out = tmp_path / "t1"
   argv = [sys.executable, "-m", "launch.tables", "--table", "1", "--scenes", str(scene), "--seeds", "0",
-          "--out", str(out), "--backend", "local", "--relight_steps", "2", "--gin_configs", *GIN,
+          "--out", str(out), "--backend", "local", "--relight_steps", "2", "--turntable_frames", "4",
+          "--gin_configs", *GIN,
           "--gin_bindings", *TINY]
   # The nine jobs compile the same tiny programs: a persistent compilation cache (inherited by
   # every job's process) compiles them once.

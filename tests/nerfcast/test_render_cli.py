@@ -14,6 +14,8 @@ from nerfcast import render_cli, render_views
 from nerfcast import train as train_lib
 
 ROOT = Path(__file__).resolve().parents[2]
+# The module's tests share one trained run (a module fixture): one worker runs them all.
+pytestmark = pytest.mark.xdist_group("nerfcast_render_cli")
 
 
 @pytest.fixture(scope="module")

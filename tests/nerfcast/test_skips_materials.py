@@ -17,6 +17,9 @@ from nerfcast import data as data_lib
 from nerfcast import skips
 from nerfcast.model import NerfCastConfig
 
+# The module's tests share rendered scenes (module fixtures): one worker runs them all.
+pytestmark = pytest.mark.xdist_group("nerfcast_skips_materials")
+
 if os.environ.get("CI") != "true":
   pytest.importorskip("mitsuba", reason="datagen's renderer (mitsuba) is not installed")
 

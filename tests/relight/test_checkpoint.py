@@ -57,7 +57,8 @@ def wait_for_rows(proc, out, rows, timeout=240):
 def uninterrupted(dataset, tmp_path_factory):
   """(folder, result) of LONG run in this process without interruption, on 2 devices."""
   reference = tmp_path_factory.mktemp("uninterrupted")
-  ref = train.train(reference, dataset=dataset, **dict(relight_tiny.TINY_RUN, **LONG))
+  # Checkpoints only at stage ends (forced): the reference needs none of the periodic ones.
+  ref = train.train(reference, dataset=dataset, **dict(relight_tiny.TINY_RUN, **LONG, checkpoint_every=100))
   assert ref["step"] == TOTAL
   return reference, ref
 

@@ -11,13 +11,16 @@ from relight import cli, train
 from nerf_synthetic_folder import write_nerf_synthetic
 
 relight_tiny.share_compiled_programs()
+# The module's tests share one trained checkpoint (a module fixture): one worker runs them all.
+pytestmark = pytest.mark.xdist_group("relight_cli")
 
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
   root = tmp_path_factory.mktemp("cli")
   dataset = relight_tiny.write_toy_dataset(root / "ds", num_scenes=2, num_train=4, size=16)
-  run = dict(relight_tiny.TINY_RUN, stages=[{"frames": 3, "steps": 2, "lr": 1e-3}], checkpoint_every=10)
+  # TINY_RUN's first denoiser stage, shortened: its programs are test_train's (compiled once).
+  run = dict(relight_tiny.TINY_RUN, stages=[dict(relight_tiny.TINY_RUN["stages"][0], steps=2)], checkpoint_every=10)
   train.train(root / "run", dataset=dataset, num_devices=1, **run)
   return cli.export(root / "run", root / "export")
 

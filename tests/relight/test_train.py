@@ -1,6 +1,8 @@
 """The trainer on the real UNet and VAE at a tiny size: sharded (data x fsdp) equals unsharded
 (restore on a smaller mesh: test_checkpoint's SIGTERM test), stage transitions continue params and optimizer state,
 the denoiser step trains classifier-free guidance, bf16 option."""
+import shutil
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,14 +16,11 @@ from relight import schedule
 from relight import train
 
 relight_tiny.share_compiled_programs()
+# The module's tests share one 1-device run (a module fixture): one worker runs them all.
+pytestmark = pytest.mark.xdist_group("relight_train")
 RUN = relight_tiny.TINY_RUN
-TOTAL = 2 + 3 + 3
-
-
-def trained_alike(got, want):
-  """Two meshes' runs of RUN (relight_tiny.assert_trained_alike)."""
-  relight_tiny.assert_trained_alike(jax.device_get(got), jax.device_get(want), lr=relight_tiny.TINY_LR,
-                                    steps=TOTAL)
+STAGE1_END = 2 + 3  # the VAE stage, then denoiser stage 1 (2 frames)
+TOTAL = STAGE1_END + 3
 
 
 @pytest.fixture(scope="module")
@@ -30,10 +29,20 @@ def dataset(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def one_device_run(dataset, tmp_path_factory):
-  out = tmp_path_factory.mktemp("run1")
+def stage1_and_full_run(dataset, tmp_path_factory):
+  """RUN on one device, stopped at the end of denoiser stage 1 (that folder kept as a copy,
+  and its state), then resumed to the end: (copy at STAGE1_END, state there, folder, result)."""
+  out = tmp_path_factory.mktemp("run1") / "run"
+  first = train.train(out, dataset=dataset, num_devices=1, stop_at_step=STAGE1_END, **RUN)
+  at_stage1 = tmp_path_factory.mktemp("run1_stage1") / "run"
+  shutil.copytree(out, at_stage1)
   result = train.train(out, dataset=dataset, num_devices=1, **RUN)
-  return out, result
+  return at_stage1, jax.device_get(first["state"]), out, result
+
+
+@pytest.fixture(scope="module")
+def one_device_run(stage1_and_full_run):
+  return stage1_and_full_run[2:]
 
 
 def tree_close(a, b, rtol=2e-5, atol=2e-6):
@@ -43,20 +52,20 @@ def tree_close(a, b, rtol=2e-5, atol=2e-6):
     np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
 
 
-def test_eight_devices_with_fsdp_and_views_match_one(dataset, one_device_run, tmp_path):
+def test_eight_devices_with_fsdp_and_views_match_one(dataset, stage1_and_full_run, tmp_path):
   """The batch split over 8 devices (data 2 x fsdp 2), the parameters sharded 2-way over
-  'fsdp' and each scene's frames split 2-way over 'views': the same losses and training
-  as on one device."""
-  out1, r1 = one_device_run
+  'fsdp' and each scene's 2 frames split 2-way over 'views': through the VAE stage and
+  denoiser stage 1, the same losses and training as on one device."""
+  _, state1, out1, _ = stage1_and_full_run
   import relight.mesh as m
   old = m.MIN_FSDP_SIZE
   m.MIN_FSDP_SIZE = 16  # shard even the tiny model's small kernels
   try:
     out8 = tmp_path / "run8"
-    r8 = train.train(out8, dataset=dataset, num_devices=8, fsdp=2, views=2, **RUN)
+    r8 = train.train(out8, dataset=dataset, num_devices=8, fsdp=2, views=2, stop_at_step=STAGE1_END, **RUN)
   finally:
     m.MIN_FSDP_SIZE = old
-  assert r1["step"] == r8["step"] == TOTAL
+  assert r8["step"] == STAGE1_END
   assert r8["mesh"].devices.size == 8 and dict(r8["mesh"].shape) == {"data": 2, "fsdp": 2, "views": 2}
   unet = r8["state"]["unet"]
   kernel = unet["params"]["conv_in"]["kernel"]
@@ -66,14 +75,15 @@ def test_eight_devices_with_fsdp_and_views_match_one(dataset, one_device_run, tm
   for moment in (adam["mu"] if isinstance(adam, dict) else adam.mu, adam["nu"] if isinstance(adam, dict) else adam.nu,
                  unet["ema"]):
     assert moment["conv_in"]["kernel"].sharding.spec == kernel.sharding.spec
-  l1, l8 = relight_tiny.read_losses(out1), relight_tiny.read_losses(out8)
-  assert [s for s, _ in l1] == list(range(1, TOTAL + 1))
+  l1, l8 = relight_tiny.read_losses(out1)[:STAGE1_END], relight_tiny.read_losses(out8)
+  assert [s for s, _ in l8] == [s for s, _ in l1] == list(range(1, STAGE1_END + 1))
   np.testing.assert_allclose([v for _, v in l8], [v for _, v in l1], rtol=2e-5)
-  trained_alike(r8["state"], r1["state"])
+  relight_tiny.assert_trained_alike(jax.device_get(r8["state"]), state1, lr=relight_tiny.TINY_LR,
+                                    steps=STAGE1_END)
   # The run really trained: the denoiser's parameters moved.
   p0 = train.split_params(train.build_models(RUN["unet_config"], RUN["vae_config"], RUN["seed"])[0])[1]
   assert max(np.abs(np.asarray(a) - np.asarray(b)).max()
-             for a, b in zip(jax.tree.leaves(p0), jax.tree.leaves(r1["state"]["unet"]["params"]))) > 1e-4
+             for a, b in zip(jax.tree.leaves(p0), jax.tree.leaves(state1["unet"]["params"]))) > 1e-4
 
 
 def numpy_adam(params, grads, mu, nu, count, lr, clip, b1=0.9, b2=0.999, eps=1e-8):
@@ -91,11 +101,11 @@ def numpy_adam(params, grads, mu, nu, count, lr, clip, b1=0.9, b2=0.999, eps=1e-
   return out
 
 
-def test_stage_transition_continues_params_and_optimizer(dataset, tmp_path):
-  # Stop at the end of denoiser stage 1 (step 5), then take the first stage-2 step.
+def test_stage_transition_continues_params_and_optimizer(dataset, stage1_and_full_run, tmp_path):
+  # The run stopped at the end of denoiser stage 1 (step 5) takes the first stage-2 step.
   out = tmp_path / "stages"
-  first = train.train(out, dataset=dataset, num_devices=1, stop_at_step=5, **RUN)
-  before, record = relight_tiny.final_params(out, 5, like=first["state"])
+  shutil.copytree(stage1_and_full_run[0], out)
+  before, record = relight_tiny.final_params(out, 5, like=stage1_and_full_run[1])
   assert record["stage"] == 1 and record["frames"] == 2
   after = train.train(out, dataset=dataset, num_devices=1, stop_at_step=6, **RUN)
   after = jax.device_get(after["state"])
