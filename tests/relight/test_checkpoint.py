@@ -16,24 +16,23 @@ import numpy as np
 import pytest
 
 import relight_tiny
-from relight import train
 
 relight_tiny.share_compiled_programs()
+# One worker runs this module with test_train and test_multihost (conftest.tiny_run).
+pytestmark = pytest.mark.xdist_group("relight_tiny_run")
 RUNNER = str(Path(relight_tiny.__file__))  # the train CLI, batches optionally delayed
-LONG = dict(stages=[{"frames": 2, "steps": 10, "lr": 3e-3}, {"frames": 4, "steps": 4, "lr": 3e-3}],
-            num_devices=2)
-TOTAL = 2 + 10 + 4
+TOTAL = relight_tiny.TOTAL_STEPS  # VAE 2, then 5 steps of N = 2, then 5 of N = 4
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-  return relight_tiny.write_toy_dataset(tmp_path_factory.mktemp("ds"), num_scenes=3, num_train=5, size=16)
+def dataset(tiny_dataset):
+  return tiny_dataset
 
 
-def launch(out, dataset, delay="0", devices=None, run=LONG):
+def launch(out, dataset, delay="0", devices=None, run=None):
   """The train CLI on `run` in a subprocess (with `devices` CPU devices if given)."""
   cmd = [sys.executable, RUNNER, "--out", str(out), "--gin_bindings",
-         *relight_tiny.gin_bindings(dataset, **run)]
+         *relight_tiny.gin_bindings(dataset, **(run or {}))]
   env = dict(os.environ, RELIGHT_TEST_BATCH_DELAY=delay)
   if devices is not None:
     env["JAX_NUM_CPU_DEVICES"] = str(devices)
@@ -53,23 +52,13 @@ def wait_for_rows(proc, out, rows, timeout=240):
   raise AssertionError("run made no progress")
 
 
-@pytest.fixture(scope="module")
-def uninterrupted(dataset, tmp_path_factory):
-  """(folder, result) of LONG run in this process without interruption, on 2 devices."""
-  reference = tmp_path_factory.mktemp("uninterrupted")
-  # Checkpoints only at stage ends (forced): the reference needs none of the periodic ones.
-  ref = train.train(reference, dataset=dataset, **dict(relight_tiny.TINY_RUN, **LONG, checkpoint_every=100))
-  assert ref["step"] == TOTAL
-  return reference, ref
-
-
-def test_sigterm_checkpoints_then_kill9_and_resume_on_another_device_count(dataset, uninterrupted, tmp_path):
+def test_sigterm_checkpoints_then_kill9_and_resume_on_another_device_count(dataset, tiny_run, tmp_path):
   """SIGTERM on 2 devices: a checkpoint with the data-iterator state, exit 0. The same folder
   resumed by the train CLI in a process with 1 device (its own resume path, re-laid out on
   the smaller mesh) is killed with kill -9 mid-way; resumed once more, it trains to the last
-  step as the uninterrupted 2-device run did."""
+  step as the shared 1-device run (conftest.tiny_run, never signalled) did."""
   out = tmp_path / "term"
-  all_devices = dict(LONG, num_devices=None)  # the mesh is every device the process has
+  all_devices = dict(num_devices=None)  # the mesh is every device the process has
   proc = launch(out, dataset, delay="0.15", devices=2, run=all_devices)
   wait_for_rows(proc, out, 5)
   proc.send_signal(signal.SIGTERM)
@@ -108,7 +97,7 @@ def test_sigterm_checkpoints_then_kill9_and_resume_on_another_device_count(datas
   assert [s for s, _ in relight_tiny.read_losses(out)] == list(range(1, TOTAL + 1))  # each step once
   leaves = [np.asarray(x) for x in jax.tree.leaves(state)]
   assert all(np.all(np.isfinite(x)) for x in leaves if np.issubdtype(x.dtype, np.inexact))
-  reference, ref = uninterrupted  # same losses and training; sums ordered by another mesh
+  reference, ref = tiny_run.dir, tiny_run.result  # never signalled, 1 device: same losses and training
   np.testing.assert_allclose(relight_tiny.read_losses(out), relight_tiny.read_losses(reference), rtol=2e-5)
   got, _ = relight_tiny.final_params(out, like=ref["state"])
-  relight_tiny.assert_trained_alike(got, jax.device_get(ref["state"]), lr=3e-3, steps=TOTAL)
+  relight_tiny.assert_trained_alike(got, jax.device_get(ref["state"]), lr=relight_tiny.TINY_LR, steps=TOTAL)

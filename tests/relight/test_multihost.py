@@ -6,43 +6,37 @@ import json
 import subprocess
 import sys
 
-import jax
 import numpy as np
 import pytest
 
 import relight_tiny
 from launch import tpu
-from relight import train
 
 relight_tiny.share_compiled_programs()
+# One worker runs this module with test_train and test_checkpoint (conftest.tiny_run).
+pytestmark = pytest.mark.xdist_group("relight_tiny_run")
+
+# The VAE stage and denoiser stage 1 (stage transitions are the single-process tests'):
+# two programs to compile on the two processes' mesh, compared with the shared 1-device
+# run (conftest.tiny_run) where it stopped, at the end of that stage.
+# (jax_share_binary_between_hosts, process 0 compiling for both, hung here: both processes waited.)
+STAGES = relight_tiny.TINY_RUN["stages"][:1]
+STEPS = relight_tiny.STAGE1_END
 
 
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-  return relight_tiny.write_toy_dataset(tmp_path_factory.mktemp("ds"), num_scenes=3, num_train=5, size=16)
-
-
-# The VAE stage and one denoiser stage (stage transitions are the single-process tests'):
-# three programs to compile, on the 1-device mesh (shared with test_train's runs) and on
-# the two processes' mesh. (jax_share_binary_between_hosts, process 0 compiling for both,
-# hung here: both processes waited.)
-RUN = dict(relight_tiny.TINY_RUN, stages=relight_tiny.TINY_RUN["stages"][:1])
-STEPS = RUN["vae_stage"]["steps"] + RUN["stages"][0]["steps"]
-
-
-def test_two_processes_match_one_device(dataset, tmp_path):
-  ref = train.train(tmp_path / "one", dataset=dataset, num_devices=1, **RUN)
+def test_two_processes_match_one_device(tiny_dataset, tiny_run, tmp_path):
+  dataset = tiny_dataset
   out = tmp_path / "multi"
   # Started as a user starts it: the launcher's local mesh (2 trainer processes, 4 devices each).
   proc = subprocess.run([sys.executable, "-m", "launch.tpu", "--local", "2x4", "--out", str(out), "--run",
                          "--timeout", "400", "--",
-                         "--gin_bindings", *relight_tiny.gin_bindings(dataset, stages=RUN["stages"])],
+                         "--gin_bindings", *relight_tiny.gin_bindings(dataset, stages=STAGES)],
                         capture_output=True, text=True, timeout=500)
   logs = "".join(p.read_text()[-3000:] for p in sorted(tpu.local_logs(out).glob("*.log")))
   assert proc.returncode == 0, proc.stderr + logs
   assert json.loads((out / "run.json").read_text())["mesh"] == {"data": 8, "fsdp": 1}  # one mesh over both hosts' 8 devices
-  np.testing.assert_allclose(relight_tiny.read_losses(out), relight_tiny.read_losses(tmp_path / "one"),
+  np.testing.assert_allclose(relight_tiny.read_losses(out), relight_tiny.read_losses(tiny_run.dir)[:STEPS],
                              rtol=2e-5)
-  got, record = relight_tiny.final_params(out, like=ref["state"])
+  got, record = relight_tiny.final_params(out, like=tiny_run.stage1_state)
   assert int(got["step"]) == STEPS and record["stage"] == 1
-  relight_tiny.assert_trained_alike(got, jax.device_get(ref["state"]), lr=relight_tiny.TINY_LR, steps=STEPS)
+  relight_tiny.assert_trained_alike(got, tiny_run.stage1_state, lr=relight_tiny.TINY_LR, steps=STEPS)

@@ -16,33 +16,21 @@ from relight import schedule
 from relight import train
 
 relight_tiny.share_compiled_programs()
-# The module's tests share one 1-device run (a module fixture): one worker runs them all.
-pytestmark = pytest.mark.xdist_group("relight_train")
+# One worker runs this module with test_checkpoint and test_multihost (conftest.tiny_run).
+pytestmark = pytest.mark.xdist_group("relight_tiny_run")
 RUN = relight_tiny.TINY_RUN
-STAGE1_END = 2 + 3  # the VAE stage, then denoiser stage 1 (2 frames)
-TOTAL = STAGE1_END + 3
+STAGE1_END = relight_tiny.STAGE1_END  # the VAE stage, then denoiser stage 1 (2 frames)
+TOTAL = relight_tiny.TOTAL_STEPS
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-  return relight_tiny.write_toy_dataset(tmp_path_factory.mktemp("ds"), num_scenes=3, num_train=5, size=16)
+def dataset(tiny_dataset):
+  return tiny_dataset
 
 
 @pytest.fixture(scope="module")
-def stage1_and_full_run(dataset, tmp_path_factory):
-  """RUN on one device, stopped at the end of denoiser stage 1 (that folder kept as a copy,
-  and its state), then resumed to the end: (copy at STAGE1_END, state there, folder, result)."""
-  out = tmp_path_factory.mktemp("run1") / "run"
-  first = train.train(out, dataset=dataset, num_devices=1, stop_at_step=STAGE1_END, **RUN)
-  at_stage1 = tmp_path_factory.mktemp("run1_stage1") / "run"
-  shutil.copytree(out, at_stage1)
-  result = train.train(out, dataset=dataset, num_devices=1, **RUN)
-  return at_stage1, jax.device_get(first["state"]), out, result
-
-
-@pytest.fixture(scope="module")
-def one_device_run(stage1_and_full_run):
-  return stage1_and_full_run[2:]
+def one_device_run(tiny_run):
+  return tiny_run.dir, tiny_run.result
 
 
 def tree_close(a, b, rtol=2e-5, atol=2e-6):
@@ -52,11 +40,11 @@ def tree_close(a, b, rtol=2e-5, atol=2e-6):
     np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
 
 
-def test_eight_devices_with_fsdp_and_views_match_one(dataset, stage1_and_full_run, tmp_path):
+def test_eight_devices_with_fsdp_and_views_match_one(dataset, tiny_run, tmp_path):
   """The batch split over 8 devices (data 2 x fsdp 2), the parameters sharded 2-way over
   'fsdp' and each scene's 2 frames split 2-way over 'views': through the VAE stage and
   denoiser stage 1, the same losses and training as on one device."""
-  _, state1, out1, _ = stage1_and_full_run
+  state1, out1 = tiny_run.stage1_state, tiny_run.dir
   import relight.mesh as m
   old = m.MIN_FSDP_SIZE
   m.MIN_FSDP_SIZE = 16  # shard even the tiny model's small kernels
@@ -101,17 +89,18 @@ def numpy_adam(params, grads, mu, nu, count, lr, clip, b1=0.9, b2=0.999, eps=1e-
   return out
 
 
-def test_stage_transition_continues_params_and_optimizer(dataset, stage1_and_full_run, tmp_path):
-  # The run stopped at the end of denoiser stage 1 (step 5) takes the first stage-2 step.
+def test_stage_transition_continues_params_and_optimizer(dataset, tiny_run, tmp_path):
+  # The run stopped at the end of denoiser stage 1 takes the first stage-2 step.
   out = tmp_path / "stages"
-  shutil.copytree(stage1_and_full_run[0], out)
-  before, record = relight_tiny.final_params(out, 5, like=stage1_and_full_run[1])
+  shutil.copytree(tiny_run.stage1_dir, out)
+  before, record = relight_tiny.final_params(out, STAGE1_END, like=tiny_run.stage1_state)
   assert record["stage"] == 1 and record["frames"] == 2
-  after = train.train(out, dataset=dataset, num_devices=1, stop_at_step=6, **RUN)
+  after = train.train(out, dataset=dataset, num_devices=1, stop_at_step=STAGE1_END + 1, **RUN)
   after = jax.device_get(after["state"])
   adam = before["unet"]["opt"][1]  # (clip state, adam state), restored as `first`'s structure
-  assert int(adam.count) == 3  # three denoiser steps so far
-  assert int(np.asarray(after["unet"]["opt"][1].count)) == 4  # continued, not reset
+  denoiser_steps = RUN["stages"][0]["steps"]
+  assert int(adam.count) == denoiser_steps  # the denoiser steps so far
+  assert int(np.asarray(after["unet"]["opt"][1].count)) == denoiser_steps + 1  # continued, not reset
 
   # The reference: gradients of stage 2's first batch at the stage-1 params.
   unet, vae = train.build_models(RUN["unet_config"], RUN["vae_config"], RUN["seed"])
@@ -128,14 +117,14 @@ def test_stage_transition_continues_params_and_optimizer(dataset, stage1_and_ful
   def reference_grads(unet_params, vae_params):
     latent_batch = fns.encode(vae_params, batch, record["latent_scale"])
     loss = lambda p: losses.diffusion_loss(nnx.merge(ugraph, p, urest), latent_batch,
-                                           train.step_rng(RUN["seed"], 5), fns.schedule,
+                                           train.step_rng(RUN["seed"], STAGE1_END), fns.schedule,
                                            drop_prob=RUN.get("drop_prob", 0.1))[0]
     return jax.grad(loss)(unet_params)
 
   grads = reference_grads(before["unet"]["params"], before["vae"]["ema"])
   treedef = jax.tree.structure(before["unet"]["params"])
   want = numpy_adam(jax.tree.leaves(before["unet"]["params"]), jax.tree.leaves(grads),
-                    jax.tree.leaves(adam.mu), jax.tree.leaves(adam.nu), 3,
+                    jax.tree.leaves(adam.mu), jax.tree.leaves(adam.nu), denoiser_steps,
                     RUN["stages"][1]["lr"], 1.0)
   tree_close(after["unet"]["params"], jax.tree.unflatten(treedef, want), rtol=1e-4, atol=1e-6)
   # The VAE is frozen in denoiser stages.
@@ -199,7 +188,7 @@ def test_denoiser_step_trains_guidance_by_masking_the_reference(dataset, one_dev
 
 def test_bf16_compute_trains_finite(dataset, tmp_path):
   # One denoiser stage on one device: the VAE step's program is the f32 runs' (compiled once).
-  run = dict(RUN, stages=RUN["stages"][:1])
+  run = dict(RUN, stages=[dict(RUN["stages"][0], steps=3)])
   r = train.train(tmp_path / "bf16", dataset=dataset, num_devices=1, compute_dtype="bfloat16", **run)
   assert np.isfinite(r["loss"])
   assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(jax.device_get(r["state"])))
