@@ -16,8 +16,10 @@ from launch import sweep, tables
 
 ROOT = Path(__file__).resolve().parents[2]
 GIN = [str(ROOT / "gin_configs/nerfcast/cpu_small.gin"), str(ROOT / "gin_configs/nerfcast/test_tiny.gin")]
-TINY = ["TrainConfig.max_steps = 4", "TrainConfig.batch_size = 64", "TrainConfig.eval_every = 2",
-        "TrainConfig.checkpoint_every = 2", "TrainConfig.eval_lpips = False", "TrainConfig.num_devices = 1"]
+# One test-view evaluation (the last step's: a point per method on the PSNR-against-seconds
+# plot) and one checkpoint per run: the test is about the table's plumbing.
+TINY = ["TrainConfig.max_steps = 4", "TrainConfig.batch_size = 64", "TrainConfig.eval_every = 4",
+        "TrainConfig.checkpoint_every = 4", "TrainConfig.eval_lpips = False", "TrainConfig.num_devices = 1"]
 
 
 def test_rows_of_the_three_tables():
