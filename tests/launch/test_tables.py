@@ -79,7 +79,7 @@ def test_tiny_table_1_end_to_end(tmp_path):
           "--out", str(out), "--backend", "local", "--relight_steps", "2", "--turntable_frames", "4",
           "--gin_configs", *GIN,
           "--gin_bindings", *TINY]
-  # The nine jobs compile the same tiny programs: a persistent compilation cache (inherited by
+  # The five jobs compile the same tiny programs: a persistent compilation cache (inherited by
   # every job's process) compiles them once.
   env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jit"),
              JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")

@@ -1,7 +1,7 @@
 """The relight trainer tests' one shared run (relight_tiny.TINY_RUN on one device).
 
 test_train, test_checkpoint and test_multihost each compare against it; they carry the
-same xdist group, so one worker runs all three and the run is made once.
+same xdist group (relight_tiny.SHARED_RUN_GROUP), so one worker runs all three and the run is made once.
 """
 import shutil
 import types
@@ -10,9 +10,6 @@ import jax
 import pytest
 
 import relight_tiny
-
-SHARED_RUN_GROUP = "relight_tiny_run"
-
 
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory):

@@ -42,6 +42,8 @@ TINY_RUN = dict(stages=[{"frames": 2, "steps": 5, "lr": TINY_LR}, {"frames": 4, 
                 unet_config=TINY_UNET, vae_config=TINY_VAE)
 STAGE1_END = TINY_RUN["vae_stage"]["steps"] + TINY_RUN["stages"][0]["steps"]  # 7
 TOTAL_STEPS = STAGE1_END + TINY_RUN["stages"][1]["steps"]  # 12
+# The xdist group of the modules that share conftest.tiny_run (one worker makes it once).
+SHARED_RUN_GROUP = "relight_tiny_run"
 # The model configs as the train CLI gets them: (gin name, fields, the config they build).
 CONFIG_BINDINGS = {"unet_config": ("UNetConfig", TINY_UNET_ARGS, TINY_UNET),
                    "vae_config": ("VAEConfig", TINY_VAE_ARGS, TINY_VAE)}

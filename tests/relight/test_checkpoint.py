@@ -19,7 +19,7 @@ import relight_tiny
 
 relight_tiny.share_compiled_programs()
 # One worker runs this module with test_train and test_multihost (conftest.tiny_run).
-pytestmark = pytest.mark.xdist_group("relight_tiny_run")
+pytestmark = pytest.mark.xdist_group(relight_tiny.SHARED_RUN_GROUP)
 RUNNER = str(Path(relight_tiny.__file__))  # the train CLI, batches optionally delayed
 TOTAL = relight_tiny.TOTAL_STEPS  # VAE 2, then 5 steps of N = 2, then 5 of N = 4
 

@@ -14,7 +14,7 @@ from launch import tpu
 
 relight_tiny.share_compiled_programs()
 # One worker runs this module with test_train and test_checkpoint (conftest.tiny_run).
-pytestmark = pytest.mark.xdist_group("relight_tiny_run")
+pytestmark = pytest.mark.xdist_group(relight_tiny.SHARED_RUN_GROUP)
 
 # The VAE stage and denoiser stage 1 (stage transitions are the single-process tests'):
 # two programs to compile on the two processes' mesh, compared with the shared 1-device

@@ -17,7 +17,7 @@ from relight import train
 
 relight_tiny.share_compiled_programs()
 # One worker runs this module with test_checkpoint and test_multihost (conftest.tiny_run).
-pytestmark = pytest.mark.xdist_group("relight_tiny_run")
+pytestmark = pytest.mark.xdist_group(relight_tiny.SHARED_RUN_GROUP)
 RUN = relight_tiny.TINY_RUN
 STAGE1_END = relight_tiny.STAGE1_END  # the VAE stage, then denoiser stage 1 (2 frames)
 TOTAL = relight_tiny.TOTAL_STEPS
@@ -97,7 +97,7 @@ def test_stage_transition_continues_params_and_optimizer(dataset, tiny_run, tmp_
   assert record["stage"] == 1 and record["frames"] == 2
   after = train.train(out, dataset=dataset, num_devices=1, stop_at_step=STAGE1_END + 1, **RUN)
   after = jax.device_get(after["state"])
-  adam = before["unet"]["opt"][1]  # (clip state, adam state), restored as `first`'s structure
+  adam = before["unet"]["opt"][1]  # (clip state, adam state), restored as tiny_run.stage1_state's structure
   denoiser_steps = RUN["stages"][0]["steps"]
   assert int(adam.count) == denoiser_steps  # the denoiser steps so far
   assert int(np.asarray(after["unet"]["opt"][1].count)) == denoiser_steps + 1  # continued, not reset
