@@ -435,7 +435,7 @@ def _run(args) -> None:
       report = sizing.size_step(target=args.target, **common)
     else:  # a CPU mesh of --devices devices needs a fresh jax
       report = sizing.size_in_subprocess(devices=args.devices, **common)
-    atomic_write_text(args.out, json.dumps(report, indent=1))
+    atomic_write_text(args.out, json.dumps(report, indent=1, allow_nan=False))
     print(sizing.summary(report))
 
 

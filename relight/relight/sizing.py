@@ -197,13 +197,20 @@ def size_step(*, config: str = "paper", fsdp: int = 1, frames: int | None = None
   with jax.set_mesh(mesh):  # the context mesh the per-shard (Mosaic) kernels are mapped over
     lowered = step.trace(*args).lower()
   report["lower_seconds"] = round(time.perf_counter() - t0, 2)
-  report["flops_per_step_unpartitioned"] = float(_first(lowered.cost_analysis()).get("flops", float("nan")))
+  report["flops_per_step_unpartitioned"] = _figure(_first(lowered.cost_analysis()), "flops")
   if compile:
     report.update(_compiled_analyses(lowered, report["devices"]))
     if tpu and report.get("flops_per_device"):  # the step time's floor on the chip
       report["roofline_step_seconds"] = roofline_seconds(tpu.kind, report["flops_per_device"],
                                                          report["bytes_accessed_per_device"])
   return report
+
+
+def _figure(cost: dict, key: str) -> float | None:
+  """One figure of a cost analysis; None (JSON null) where this backend does not give it.
+  (The CPU/TPU cost models leave out some keys; NaN would make the report invalid JSON.)"""
+  value = cost.get(key)
+  return None if value is None or value != value else float(value)
 
 
 def _first(cost):
@@ -226,10 +233,10 @@ def _compiled_analyses(lowered, devices: int) -> dict:
             "compile_error": message[:2000], **_oom_figures(message)}
   out = {"compile_seconds": round(time.perf_counter() - t0, 2), "fits": True}
   cost = _first(compiled.cost_analysis())
-  flops = float(cost.get("flops", float("nan")))
+  flops = _figure(cost, "flops")
   out["flops_per_device"] = flops
-  out["flops_per_step"] = flops * devices
-  out["bytes_accessed_per_device"] = float(cost.get("bytes accessed", float("nan")))
+  out["flops_per_step"] = None if flops is None else flops * devices
+  out["bytes_accessed_per_device"] = _figure(cost, "bytes accessed")
   if "optimal_seconds" in cost:  # TPU: the compiler's estimate of one step
     # -1 where its cost model does not cover the program (seen with a 'views' axis, and
     # with the paper step split 64 ways over 'fsdp').
@@ -286,7 +293,8 @@ def summary(report: dict) -> str:
            else "; est. step n/a (no compiler estimate)" if "est_step_seconds" in report else "")
     if "roofline_step_seconds" in report:
       est += f" (roofline {report['roofline_step_seconds']:.3g} s)"
-    lines.append(f"FLOPs/step {report['flops_per_step']:.3e} ({report['flops_per_device']:.3e} per device); "
+    sci = lambda x: "n/a" if x is None else f"{x:.3e}"  # noqa: E731  (null: no cost-model figure)
+    lines.append(f"FLOPs/step {sci(report['flops_per_step'])} ({sci(report['flops_per_device'])} per device); "
                  f"per-device memory: args {gib(m['argument_size_in_bytes'])}, temps {gib(m['temp_size_in_bytes'])}, "
                  f"peak ~{gib(m['peak_estimate_bytes'])}{est}; compile {report['compile_seconds']} s")
   return "\n".join(lines)
@@ -327,7 +335,7 @@ def main(argv=None):
   report = size_step(config=a.config, fsdp=a.fsdp, frames=a.frames, image_size=a.image_size,
                      per_device_batch=a.per_device_batch, remat=a.remat, target=a.target,
                      unet_fields=a.unet_fields, views=a.views)
-  print(json.dumps(report) if a.json else summary(report))
+  print(json.dumps(report, allow_nan=False) if a.json else summary(report))
 
 
 if __name__ == "__main__":

@@ -87,7 +87,10 @@ def test_tiny_step_compiled_by_the_tpu_compiler_with_fsdp_and_views(tmp_path, ca
                    "--image-size", "64", "--unet-fields", json.dumps(TPU_UNET), "--out", str(out)])
   printed = capsys.readouterr()
   assert code == 0, printed.err[-3000:]
-  report = json.loads(out.read_text())
+  # Strict JSON: a figure the cost model leaves out is null, never a bare NaN.
+  report = json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in {out.name}"))
+  unpartitioned = report["flops_per_step_unpartitioned"]
+  assert unpartitioned is None or unpartitioned > 0
   assert report["target"] == "v5p:2x2x1" and report["accelerator_type"] == "v5p-8"
   assert report["platform"] == "tpu" and report["device_kind"] == "TPU v5"
   assert report["devices"] == 4 and report["mesh"] == {"data": 1, "fsdp": 2, "views": 2}
@@ -129,8 +132,9 @@ def test_paper_sizing_reads_the_paper_gin():
   assert (facts["image_size"], facts["frames"], facts["latent_hw"]) == (512, 64, [64, 64])
   assert facts["compute_dtype"] == "bfloat16" and facts["unet_config"]["remat"] is False
   assert facts["state_bytes_total"] == 16 * facts["unet_params"]
-  _, _, remat, _ = sizing.unet_train_step(config="paper", frames=8, remat=True)
-  assert remat["unet_config"]["remat"] is True and remat["frames"] == 8
+  # The flag, not the file, decides remat; the config says so without a second build of the
+  # paper UNet (~10 s of tracing). Overriding the frames: test_tiny_sizing_report_on_8_devices.
+  assert sizing.unet_config("paper", remat=True).remat is True
 
 
 def test_the_size_cli_replaces_only_a_sizing_report(tmp_path):
