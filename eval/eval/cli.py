@@ -42,9 +42,13 @@ PRED_SUFFIXES = (".png", ".exr")
 
 
 def parse_pred(spec: str) -> tuple[str, Path]:
-  method, sep, folder = spec.partition("=")
-  if not sep or not method or not folder:
+  """METHOD=FOLDER. A method's name may hold '=' (Table 3's 'ours, N = 1'), and so may a path:
+  the split taken is the first whose FOLDER exists, else the first (the folder check then
+  names the folder that is missing)."""
+  splits = [(spec[:i], spec[i + 1:]) for i, ch in enumerate(spec) if ch == "=" and 0 < i < len(spec) - 1]
+  if not splits:
     raise argparse.ArgumentTypeError(f"--pred wants METHOD=FOLDER, got {spec!r}")
+  method, folder = next((s for s in splits if Path(s[1]).is_dir()), splits[0])
   return method, Path(folder)
 
 

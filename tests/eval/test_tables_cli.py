@@ -147,6 +147,24 @@ def test_cli_writes_results_and_tables(toy, capsys):
   assert json.loads((combined / "eval_info.json").read_text())["inputs"] == [str(out / "results.json")] * 2
 
 
+def test_a_method_name_or_a_folder_may_hold_an_equals_sign(toy, tmp_path, capsys):
+  # Table 3's rows are 'ours, N = 1' ...; a folder may be called 'lr=1e-3'. The split taken is
+  # the one whose folder exists; with none, the error names the folder after the first '='.
+  root, _ = toy
+  odd = tmp_path / "lr=1e-3"
+  odd.symlink_to(root / "good", target_is_directory=True)
+  out = tmp_path / "out"
+  assert run_cli("--scene", root / "scene", "--pred", f"ours, N = 1={root / 'good'}",
+                 "--pred", f"base={odd}", "--out", out, "--protocol", "full") == 0
+  methods = json.loads((out / "results.json").read_text())["methods"]
+  assert methods["ours, N = 1"]["predictions"] == str(root / "good")
+  assert methods["base"]["predictions"] == str(odd)
+  assert methods["ours, N = 1"]["mean"] == methods["base"]["mean"]  # the same images, by both names
+  assert run_cli("--scene", root / "scene", "--pred", f"ours, N = 1={tmp_path / 'none'}",
+                 "--out", tmp_path / "o2") == 2
+  assert f"{tmp_path / 'none'}: prediction folder does not exist" in capsys.readouterr().err
+
+
 def test_cli_reruns_into_its_own_output_and_writes_into_others_only_when_told(toy, tmp_path, capsys):
   root, _ = toy
   args = ["--scene", root / "scene", "--pred", f"good={root / 'good'}", "--no-grid"]
