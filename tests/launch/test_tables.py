@@ -42,6 +42,14 @@ def test_rows_of_the_three_tables():
   assert [j.variant for j in t5 if j.scene.name == "a"] == ["no_embedding", "appearance_embedding", "full"]
 
 
+def test_every_row_label_reaches_eval_whole(tmp_path):
+  # The sweep hands eval.cli `--pred LABEL=FOLDER`; Table 3's labels hold '=' themselves.
+  from eval.cli import parse_pred  # noqa: PLC0415
+  for table in (1, 3, 5):
+    for job in tables.plan_table(table, [tmp_path], [0], tables.CHECKPOINT, 20):
+      assert parse_pred(f"{job.label}={tmp_path}") == (job.label, tmp_path), job.label
+
+
 def test_a_scene_without_the_needed_set_is_refused_first(tmp_path):
   toy_scene.write_toy_scene(tmp_path / "toy", num_train=3, num_test=1, size=16)
   out = tmp_path / "t5"
