@@ -152,6 +152,21 @@ def fit_to_scene(model_config, data: data_lib.SceneData):
   return dataclasses.replace(model_config, **changes)
 
 
+def init_model(model_config, num_images: int, reference_index: int, train_config: TrainConfig):
+  """(model, optimizer) at their initial values, made by one jitted program.
+
+  Built eagerly, every initializer and optimizer buffer is a program of its own (about 50
+  small compiles, ~4 s of each train or render process on 2 cores); one program compiles
+  once, and the persistent compilation cache keeps it for the next process."""
+  @nnx.jit
+  def build():
+    model = model_lib.NerfCastModel(model_config, num_images, reference_index,
+                                    rngs=nnx.Rngs(train_config.seed))
+    return model, nnx.Optimizer(model, make_optimizer(train_config), wrt=nnx.Param)
+
+  return build()
+
+
 class Trainer:
   """Model, optimizer, data and jitted step of one run (in-process API; main() wraps it)."""
 
@@ -175,9 +190,8 @@ class Trainer:
     self.mesh = sharding.make_mesh(self.config.num_devices)
     sharding.check_batch_size(self.config.batch_size, self.mesh)
     self.compute_dtype = jnp.dtype(self.config.compute_dtype)
-    model = model_lib.NerfCastModel(self.model_config, self.data.num_images, self.data.reference_index,
-                                    rngs=nnx.Rngs(self.config.seed))
-    optimizer = nnx.Optimizer(model, make_optimizer(self.config), wrt=nnx.Param)
+    model, optimizer = init_model(self.model_config, self.data.num_images, self.data.reference_index,
+                                  self.config)
     self.model_graphdef, model_state = nnx.split(model)
     self.opt_graphdef, opt_state = nnx.split(optimizer)
     self.state = sharding.replicate({"model": model_state, "opt": opt_state}, self.mesh)
