@@ -1,7 +1,8 @@
 """The relight trainer tests' one shared run (relight_tiny.TINY_RUN on one device).
 
-test_train, test_checkpoint and test_multihost each compare against it; they carry the
-same xdist group (relight_tiny.SHARED_RUN_GROUP), so one worker runs all three and the run is made once.
+test_train, test_checkpoint and test_multihost each compare against it and test_cli exports it;
+they carry the same xdist group (relight_tiny.SHARED_RUN_GROUP), so one worker runs all four and
+the run is made once.
 """
 import shutil
 import types

@@ -7,22 +7,18 @@ import relight_tiny
 from eval.importers import import_nerf_synthetic
 from eval.scene import load_scene, load_split
 from eval.toy_scene import write_toy_scene
-from relight import cli, train
+from relight import cli
 from nerf_synthetic_folder import write_nerf_synthetic
 
 relight_tiny.share_compiled_programs()
-# The module's tests share one trained checkpoint (a module fixture): one worker runs them all.
-pytestmark = pytest.mark.xdist_group("relight_cli")
+# The module exports the trainer tests' shared run (conftest.tiny_run): it carries their xdist
+# group, so the worker that made that run serves this module too and nothing is trained twice.
+pytestmark = pytest.mark.xdist_group(relight_tiny.SHARED_RUN_GROUP)
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-  root = tmp_path_factory.mktemp("cli")
-  dataset = relight_tiny.write_toy_dataset(root / "ds", num_scenes=2, num_train=4, size=16)
-  # TINY_RUN's first denoiser stage, shortened: its programs are test_train's (compiled once).
-  run = dict(relight_tiny.TINY_RUN, stages=[dict(relight_tiny.TINY_RUN["stages"][0], steps=2)], checkpoint_every=10)
-  train.train(root / "run", dataset=dataset, num_devices=1, **run)
-  return cli.export(root / "run", root / "export")
+def checkpoint(tiny_run, tmp_path_factory):
+  return cli.export(tiny_run.dir, tmp_path_factory.mktemp("cli") / "export")
 
 
 def test_groups_cover_every_view_once_with_the_reference():
