@@ -156,8 +156,8 @@ def init_model(model_config, num_images: int, reference_index: int, train_config
   """(model, optimizer) at their initial values, made by one jitted program.
 
   Built eagerly, every initializer and optimizer buffer is a program of its own (about 50
-  small compiles, ~4 s of each train or render process on 2 cores); one program compiles
-  once, and the persistent compilation cache keeps it for the next process."""
+  small compiles: 5.5-5.8 s of a cold train or render process on 2 cores, against 3.8-4.4 s
+  for the one program, which the persistent compilation cache then keeps for the next)."""
   @nnx.jit
   def build():
     model = model_lib.NerfCastModel(model_config, num_images, reference_index,
