@@ -4,6 +4,8 @@
       [--variants full,no_reflections] [--scenes diffuse,shiny] [--profile] [--out runs/bench_nerfcast]
       [--overwrite]
   python bench/bench_nerfcast.py --skip_rules [--rule_budgets 30,60,90,120] [--rule_seeds 0,1]  # part 4 only
+  python bench/bench_nerfcast.py --base paper --throughput_only --scenes diffuse --steps 5 \
+      --gin_bindings 'TrainConfig.render_chunk = 4096'  # part 1 at Zip-NeRF sizes, beside camp_zipnerf
 
 Scenes (rendered once by datagen, 256 samples per pixel): "diffuse" is the
 built-in `diffuse_demo` (matte, one light), fitted on its own images; "shiny"
@@ -12,7 +14,10 @@ is the built-in `shiny_demo` (glossy blob and gold torus), fitted on its
 eval's analytic toy sphere. `--views` training views each (issue 11: 16-64).
 Part 1 (throughput, 1 device, the cpu_small model): train and render rays/s per
 variant, the ratio to no_reflections measured in the same process, and render
-cost per ray against the train step's.
+cost per ray against the train step's. `--base paper` layers the variants on
+paper.gin instead (Zip-NeRF sizes: 2^21-row tables, 10 levels to 8192, 64/64/32
+samples, 6 multisamples) and prints the ratios to camp_zipnerf's figures at the
+same sizes, quoted from a measured run (camp is not installed here).
 Part 2 (error against run time): each variant trained on each scene; at each
 budget of training seconds (compilation included, evaluation excluded) all test
 views are scored (PSNR, SSIM, LPIPS-alex). Prints the table beside the targets
@@ -51,13 +56,14 @@ MARKER = "bench_nerfcast.json"  # marks --out as this bench's folder (eval.atomi
 
 
 EXTRA_GIN_FILES: list[str] = []  # --quick adds the tiny test model
+BASE_CONFIG = ["cpu_small.gin"]  # --base paper: the Zip-NeRF-size model (gin_configs/nerfcast/paper.gin)
 
 
 
 def _parse_variant(variant: str, extra_bindings=()):
   from nerfcast import train as train_lib
   variant_file = VARIANT_FILES[variant]
-  train_lib.parse_gin([str(ROOT / "gin_configs/nerfcast/cpu_small.gin"), *EXTRA_GIN_FILES,
+  train_lib.parse_gin([str(ROOT / "gin_configs/nerfcast" / BASE_CONFIG[0]), *EXTRA_GIN_FILES,
                        *([str(ROOT / "gin_configs/nerfcast" / variant_file)] if variant_file else [])],
                       ["TrainConfig.num_devices = 1", *extra_bindings])
 
@@ -68,6 +74,10 @@ IMAGE_SET_OF = {"diffuse": None, "shiny": "relit_gt", "standard": None}
 TARGET_PSNR = {"diffuse": 30.0, "shiny": 28.0}
 # camp_zipnerf scaled to cpu_small's sizes, same scoring, measured side by side with nerfcast on
 # a 64 px gold rough-metal knot (32 training views, one HDR map) on this machine (issue 11).
+# camp_zipnerf at its default Zip-NeRF sizes (hash 2^21, 10 levels to 8192, 64/64/32 samples,
+# 6 multisamples), 1024 rays, 1 CPU device, measured on this machine (issue 11): the figures
+# `--base paper --throughput_only` is compared with (issue 11: nerfcast >= 1.5x, no reflections).
+CAMP_ZIPNERF_SIZES = {"train_rays_s": 89.9, "render_rays_s": 296.0}
 CAMP_QUOTED = "camp_zipnerf at cpu_small sizes, gold knot 64 px: 11.67 / 15.29 / 15.61 dB at 60 / 120 / 300 s (compile 58 s)"
 
 
@@ -133,14 +143,22 @@ def throughput(scene: Path, variants, batch: int, steps: int, extra, image_set) 
     samples = getattr(trainer.model_config, "num_samples", "?")
     rows.append({"variant": variant, "samples": samples, "train_rays_s": train_rays, "render_rays_s": render_rays})
   base = next((r for r in rows if r["variant"] == "no_reflections"), rows[0])
-  print(f"\n== throughput (1 device, batch {batch}, samples per ray {rows[0]['samples']}; "
-        f"targets: full step <= 1.3x no_reflections, render per ray <= 2x the train step's)")
+  full_target = 1.5 if BASE_CONFIG[0] == "paper.gin" else 1.3  # issue 11: at paper sizes / at the CPU config
+  print(f"\n== throughput ({BASE_CONFIG[0]}, 1 device, batch {batch}, samples per ray {rows[0]['samples']}; "
+        f"targets: full step <= {full_target}x no_reflections, render per ray <= 2x the train step's)")
   print(f"{'variant':22s} {'train rays/s':>13s} {'step cost':>10s} {'render rays/s':>14s} {'ratio':>6s} "
         f"{'render/train cost per ray':>26s}")
   for r in rows:
     print(f"{r['variant']:22s} {r['train_rays_s']:13.0f} {base['train_rays_s'] / r['train_rays_s']:9.2f}x "
           f"{r['render_rays_s']:14.0f} {r['render_rays_s'] / base['render_rays_s']:6.2f} "
           f"{r['train_rays_s'] / r['render_rays_s']:25.2f}x")
+  if BASE_CONFIG[0] == "paper.gin":
+    camp = CAMP_ZIPNERF_SIZES
+    print(f"camp_zipnerf at Zip-NeRF sizes (quoted, issue 11): {camp['train_rays_s']} train rays/s, "
+          f"{camp['render_rays_s']} render rays/s; target: no_reflections >= 1.5x camp")
+    for r in rows:
+      print(f"  {r['variant']:20s} train {r['train_rays_s'] / camp['train_rays_s']:.2f}x camp, "
+            f"render {r['render_rays_s'] / camp['render_rays_s']:.2f}x camp")
   return rows
 
 
@@ -343,6 +361,9 @@ def main(argv=None) -> int:
   parser.add_argument("--rule_budgets", default="30,60,90,120", help="part 4's training-second marks")
   parser.add_argument("--rule_seeds", default="0,1", help="part 4's seeds (its table: the mean over them)")
   parser.add_argument("--throughput_only", action="store_true", help="part 1 only")
+  parser.add_argument("--base", default="cpu_small", choices=("cpu_small", "paper"),
+                      help="the base config the variants layer on: cpu_small.gin, or paper.gin (Zip-NeRF sizes; "
+                           "parts 1 and 3, beside camp_zipnerf's quoted figures)")
   parser.add_argument("--gin_bindings", nargs="*", default=[], help="extra bindings for every run")
   parser.add_argument("--out", default=str(ROOT / "runs" / "bench_nerfcast"),
                       help=f"the bench's folder: rendered scenes (reused) and psnr_vs_time.csv; an existing "
@@ -368,6 +389,7 @@ def _run(args) -> int:
   budgets = sorted(float(b) for b in args.budgets.split(","))
   size, batch, steps = args.size, args.batch, args.steps
   extra = list(args.gin_bindings)
+  BASE_CONFIG[0] = f"{args.base}.gin"
   if args.quick:  # checks the script end to end: tiny model, the standard scene, two variants
     budgets, size, batch, steps = [1.0, 2.0], 16, 256, 3
     args.views = 8

@@ -49,3 +49,22 @@ def test_seconds_to_reach_interpolates_between_budget_points(bench):
   assert bench.seconds_to_reach(rows, 23.0) == pytest.approx(45.0)
   assert bench.seconds_to_reach(rows, 10.0) == pytest.approx(15.0)
   assert bench.seconds_to_reach(rows, 27.0) is None
+
+
+def test_base_paper_layers_the_variants_on_zip_nerf_sizes(bench):
+  # Part 1's `--base paper` is compared with camp_zipnerf at its defaults, so its model must be
+  # Zip-NeRF's (the Zip-NeRF paper: 64/64/32 samples, 6 multisamples, 2^21-row tables, 10 levels
+  # up to 8192); cpu_small is not.
+  import gin
+  from nerfcast import model as model_lib
+  try:
+    for base, zip_nerf in (("paper.gin", True), ("cpu_small.gin", False)):
+      bench.BASE_CONFIG[0] = base
+      bench._parse_variant("no_reflections")
+      c = model_lib.NerfCastConfig()
+      sizes = (tuple(c.num_samples), c.num_multisamples, c.grid_log2_table, c.grid_levels, c.grid_max_resolution)
+      assert (sizes == ((64, 64, 32), 6, 21, 10, 8192)) == zip_nerf, (base, sizes)
+      assert not c.reflections and not c.cast_reflections
+  finally:
+    bench.BASE_CONFIG[0] = "cpu_small.gin"
+    gin.clear_config()
