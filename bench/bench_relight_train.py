@@ -1,7 +1,9 @@
 """Relight trainer bench: denoiser train-step time and memory against N, MFU, and
-scaling over CPU devices, at the tiny config (32 px images, 4x4x8 latents).
+scaling over CPU devices, at the tiny config (32 px images, 4x4x8 latents), or
+(--config cpu64) the shipped CPU-scale model's step at its training batch.
 
   flock /tmp/bench.lock python bench/bench_relight_train.py            # real figures
+  python bench/bench_relight_train.py --config cpu64 [--dtype bfloat16]  # the shipped CPU model's step
   python bench/bench_relight_train.py --quick                          # seconds-ish check
 
 Per N in {1, 8, 16, 32, 64}: the trainer's sharded denoiser step
@@ -29,6 +31,12 @@ import jax.numpy as jnp
 import numpy as np
 
 
+# Per config: the N measured, scenes per step, whether the device-scaling part runs. cpu64's
+# batch and N are its training run's (gin_configs/relight/cpu64.gin: batch 4, stages N = 2, 4, 8).
+RUNS = {"tiny": {"frames": [1, 8, 16, 32, 64], "batch": 1, "scaling": True},
+        "cpu64": {"frames": [2, 4, 8], "batch": 4, "scaling": False}}
+
+
 def matmul_peak_flops(n=2048, reps=5):
   a = jnp.asarray(np.random.default_rng(0).standard_normal((n, n)), jnp.float32)
   f = jax.jit(lambda x, y: x @ y)
@@ -54,10 +62,12 @@ def concrete(args, mesh_info):
   return part, batch
 
 
-def time_step(frames, per_device_batch=1, steps=3):
+def time_step(frames, per_device_batch=1, steps=3, config="tiny", compute_dtype=None, unet_fields=None):
   from relight import sizing
-  step, args, facts, mesh_info = sizing.unet_train_step(config="tiny", frames=frames, image_size=32,
-                                                        per_device_batch=per_device_batch)
+  step, args, facts, mesh_info = sizing.unet_train_step(config=config, frames=frames,
+                                                        image_size=32 if config == "tiny" else None,
+                                                        per_device_batch=per_device_batch,
+                                                        compute_dtype=compute_dtype, unet_fields=unet_fields)
   t0 = time.perf_counter()
   compiled = step.lower(*args).compile()
   compile_s = time.perf_counter() - t0
@@ -88,19 +98,26 @@ def scaling_child(devices, frames, global_batch):
 def main():
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   p.add_argument("--quick", action="store_true", help="N in {1, 2}, devices {1, 2}: a check, not figures")
+  p.add_argument("--config", default="tiny", choices=tuple(RUNS),
+                 help="tiny: the code's defaults at 32 px; cpu64: the shipped CPU model (cpu64.gin) at its "
+                      "training batch and stages' N, without the scaling part")
+  p.add_argument("--dtype", default=None, choices=("float32", "bfloat16"), help="compute dtype (default: the config's)")
   p.add_argument("--child", nargs=3, type=int, help=argparse.SUPPRESS)
   a = p.parse_args()
   if a.child:
     scaling_child(*a.child)
     return
-  frames_list = [1, 2] if a.quick else [1, 8, 16, 32, 64]
+  run = RUNS[a.config]
+  frames_list = [1, 2] if a.quick else run["frames"]
   device_list = [1, 2] if a.quick else [1, 2, 4, 8]
   peak = matmul_peak_flops(512 if a.quick else 2048)
   print(f"measured f32 matmul peak of this CPU: {peak / 1e9:.1f} GFLOP/s (shared machine: noisy)")
+  print(f"config {a.config}, {run['batch']} scene(s) per step, compute dtype {a.dtype or 'the config default'}")
   print(f"{'N':>4} {'step s':>9} {'XLA peak MB':>12} {'temps MB':>9} {'GFLOP/step':>11} {'MFU':>7} {'compile s':>10}")
   rows = []
   for n in frames_list:
-    r = time_step(n, steps=2 if a.quick else 3)
+    r = time_step(n, per_device_batch=run["batch"], steps=2 if a.quick else 3, config=a.config,
+                  compute_dtype=a.dtype)
     rows.append(r)
     mfu = r["flops"] / r["step_s"] / peak
     print(f"{n:>4} {r['step_s']:>9.4f} {r['xla_peak_bytes'] / 2**20:>12.2f} {r['xla_temp_bytes'] / 2**20:>9.2f} "
@@ -110,6 +127,8 @@ def main():
     print(f"memory growth N={first['frames']} -> {last['frames']}: temps x"
           f"{last['xla_temp_bytes'] / max(first['xla_temp_bytes'], 1):.1f} for frames x{last['frames'] / first['frames']:.0f} "
           f"(linear would be x{last['frames'] / first['frames']:.0f}); step time x{last['step_s'] / first['step_s']:.1f}")
+  if not run["scaling"]:
+    return
   frames, batch = (2, 2) if a.quick else (8, 8)
   print(f"\nscaling: N={frames}, global batch {batch} scenes, CPU devices in subprocesses")
   base = None

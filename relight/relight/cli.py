@@ -370,7 +370,8 @@ def main(argv=None) -> int:
                  help="validated sampler steps (recorded as the default)")
   e.add_argument("--guidance", type=float, default=None, help="validated guidance scale (recorded as the default)")
   s = sub.add_parser("size", help="paper-size sizing report (eval_shape + compile for a TPU slice or a CPU mesh)")
-  s.add_argument("--config", default="paper", choices=("paper", "tiny"))
+  from relight.sizing import CONFIG_NAMES  # noqa: PLC0415  (the size command's presets)
+  s.add_argument("--config", default="paper", choices=CONFIG_NAMES)
   s.add_argument("--target", default=None,
                  help="TPU topology (v5p:4x4x4, v5e:8x8) or accelerator type (v5p-128): compile with "
                       "the TPU compiler for that slice (needs libtpu: requirements/tpu.txt)")

@@ -11,7 +11,8 @@ of the target's devices, and reads XLA's analyses of the compiled program:
                        EMA, batch), outputs, temporaries (activations), aliasing
                        (donated state)
 Configs: "paper" is gin_configs/relight/paper.gin as the trainer reads it
-(train.configs_from_gin), "tiny" the code's defaults; --remat is the flag's, and
+(train.configs_from_gin), "cpu64" gin_configs/relight/cpu64.gin (the shipped CPU-scale
+model), "tiny" the code's defaults; --remat is the flag's, and
 --unet-fields replaces UNetConfig fields.
 Targets:
   --target v5p:4x4x4 (any TPU topology name, or an accelerator type such as
@@ -52,14 +53,18 @@ from relight import vae as vae_lib
 from relight.topology import PEAK_BF16_FLOPS, Target, parse_target, roofline_seconds  # noqa: F401  (sizing's names for them)
 
 PAPER_GIN = train_lib.GIN_DIR / "paper.gin"  # the paper's settings: the one place they are written
+# Named configs read from gin files (the shipped CPU-scale model: cpu64.gin); "tiny" is the code's defaults.
+GIN_CONFIGS = {"paper": PAPER_GIN, "cpu64": train_lib.GIN_DIR / "cpu64.gin"}
+CONFIG_NAMES = (*GIN_CONFIGS, "tiny")
 TINY = {"image_size": 32, "frames": 4, "compute_dtype": "float32"}  # UNetConfig / VAEConfig defaults
 
 
 def _configs(config: str) -> dict:
   """{"unet", "vae", "image_size", "frames", "compute_dtype"} of the named config:
-  "paper" is gin_configs/relight/paper.gin as the trainer reads it, "tiny" the code defaults."""
-  if config == "paper":
-    return train_lib.configs_from_gin(PAPER_GIN)
+  "paper" is gin_configs/relight/paper.gin as the trainer reads it, "cpu64" cpu64.gin (the
+  shipped CPU-scale model), "tiny" the code defaults."""
+  if config in GIN_CONFIGS:
+    return train_lib.configs_from_gin(GIN_CONFIGS[config])
   return dict(TINY, unet=unet_lib.UNetConfig(), vae=vae_lib.VAEConfig())
 
 
@@ -125,7 +130,7 @@ def unet_train_step(*, config: str = "paper", fsdp: int = 1, frames: int | None 
                     views: int = 1):
   """(jitted sharded denoiser step, abstract args, facts, (mesh, state shardings)).
 
-  config: "paper" (gin_configs/relight/paper.gin) or "tiny" (the code's defaults).
+  config: "paper" (gin_configs/relight/paper.gin), "cpu64" (cpu64.gin) or "tiny" (the code's defaults).
   devices: the mesh's devices (default: all of this process's); abstract TPU
     devices (`target_devices`) compile for that slice.
   remat: recompute each UNet block's activations in the backward pass (UNetConfig.remat).
@@ -320,7 +325,7 @@ def size_in_subprocess(*, devices: int = 8, timeout: float = 7200, **kwargs) -> 
 
 def main(argv=None):
   p = argparse.ArgumentParser(description="Sizing report on this process's devices (see module doc).")
-  p.add_argument("--config", default="paper", choices=("paper", "tiny"))
+  p.add_argument("--config", default="paper", choices=CONFIG_NAMES)
   p.add_argument("--target", default=None, help="TPU topology (v5p:4x4x4) or accelerator type (v5p-128)")
   p.add_argument("--fsdp", type=int, default=1)
   p.add_argument("--frames", type=int, default=None)

@@ -137,6 +137,15 @@ def test_paper_sizing_reads_the_paper_gin():
   assert sizing.unet_config("paper", remat=True).remat is True
 
 
+def test_cpu64_sizing_reads_the_shipped_models_gin():
+  """`config="cpu64"` is the shipped CPU model as trained (relight/checkpoints/cpu64/command.txt:
+  64 px images, a downsampling-4 VAE, 16 x 16 x 8 latents, N = 8 in its last stage, f32)."""
+  _, _, facts, _ = sizing.unet_train_step(config="cpu64", per_device_batch=4)
+  assert (facts["image_size"], facts["frames"], facts["latent_hw"]) == (64, 8, [16, 16])
+  assert facts["compute_dtype"] == "float32" and facts["global_batch_scenes"] == 4 * facts["devices"]
+  assert tuple(facts["unet_config"]["channels"]) == (64, 128, 128)
+
+
 def test_the_size_cli_replaces_only_a_sizing_report(tmp_path):
   """`relight.cli size --out F` may replace F when it is a report (sizing.is_report), not other JSON."""
   import json  # noqa: PLC0415
