@@ -495,6 +495,7 @@ CASES = [
     ("demo-size-4", L, ["--out", "{missing}", "--size", "4"], "missing", ["--size"]),
     ("demo-steps-0", L, ["--out", "{missing}", "--steps", "0"], "missing", ["--steps"]),
     ("demo-batch-0", L, ["--out", "{missing}", "--batch_size", "-1"], "missing", ["--batch_size"]),
+    ("demo-protocol", L, ["--out", "{missing}", "--protocol", "photo"], "missing", ["--protocol", "object"]),
     ("demo-out-file", L, ["--out", "{file}"], "file", ["{file}"]),
     ("demo-out-user", L, ["--out", "{user}"], "user", ["{user}", "--overwrite"]),
     # benches that write a folder

@@ -1,6 +1,7 @@
 """The main job on the built-in scene: datagen -> relight -> nerfcast -> eval.
 
   python -m launch.demo --out runs/demo [--size 64] [--steps 600] [--batch_size 1024]
+      [--protocol object|full|illuminerf]
 
 1. datagen renders the built-in shiny scene (16 training views, each under a
    different lighting, 8 test views under the reference lighting).
@@ -11,6 +12,10 @@
    embeddings (NeRF-W style); it renders the test views.
 4. eval scores every method (and a nearest-training-view floor), prints the table and
    writes `report.html` (tables, image grid, PSNR-against-time plots in one file).
+   The protocol is `object` unless --protocol says otherwise (docs/eval.md), as in the
+   paper's tables (docs/sweeps.md): the object over black with the test masks. The
+   reconstructions are fitted with masks over a black background and cannot render the
+   environment the test photos show behind the object; `full` scores that backdrop too.
 
 Every step is resumable: rerunning the command skips what finished. An existing --out
 that is not a demo folder (no demo.json) is refused unless --overwrite.
@@ -22,6 +27,7 @@ import sys
 import time
 from pathlib import Path
 
+from eval import protocol as protocol_lib
 from eval.atomic import claim_output_dir
 from eval.errors import InputError, int_at_least, run_cli
 from launch.steps import StepFailed, python_module, run_step
@@ -41,6 +47,8 @@ def main(argv=None) -> int:
   p.add_argument("--steps", type=int_at_least(1), default=600, help="nerfcast steps per run (CPU demo scale)")
   p.add_argument("--batch_size", type=int_at_least(1), default=1024, help="nerfcast rays per step")
   p.add_argument("--checkpoint", type=Path, default=CHECKPOINT, help="relighting model checkpoint")
+  p.add_argument("--protocol", choices=sorted(protocol_lib.PROTOCOLS), default="object",
+                 help="eval protocol (default object: the object over black with the test masks)")
   p.add_argument("--overwrite", action="store_true",
                  help="write into an existing --out that is not a demo folder (files of the same name are replaced)")
   args = p.parse_args(argv)
@@ -105,10 +113,11 @@ def _pipeline(args, out: Path) -> int:
 
   from eval import cli as eval_cli
   preds = [f"{m}={d}" for m, d in methods.items()]
-  args_eval = ["--scene", str(scene_dir), "--out", str(out / "eval"), "--overwrite"]  # the demo's own folder
+  args_eval = ["--scene", str(scene_dir), "--out", str(out / "eval"), "--overwrite",  # the demo's own folder
+               "--protocol", args.protocol]
   for spec in preds:
     args_eval += ["--pred", spec]
-  print("\n== eval: test views of the built-in scene ==")
+  print(f"\n== eval: test views of the built-in scene (protocol {args.protocol}) ==")
   code = eval_cli.main(args_eval)
   if code:
     return code
@@ -118,7 +127,7 @@ def _pipeline(args, out: Path) -> int:
   page = report_lib.write_report(out / "report.html", "demo: built-in shiny scene",
                                  [eval_cli.load_results(out / "eval" / "results.json")],
                                  [(c, f) for c, f in figures if Path(f).exists()],
-                                 notes=[f"methods: {', '.join(methods)}"])
+                                 notes=[f"methods: {', '.join(methods)}", f"protocol: {args.protocol}"])
   print(f"report: {page}")
   print(f"demo finished in {time.time() - start:.0f} s; outputs in {out}")
   return 0
