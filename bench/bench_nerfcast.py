@@ -74,11 +74,11 @@ IMAGE_SET_OF = {"diffuse": None, "shiny": "relit_gt", "standard": None}
 TARGET_PSNR = {"diffuse": 30.0, "shiny": 28.0}
 # camp_zipnerf scaled to cpu_small's sizes, same scoring, measured side by side with nerfcast on
 # a 64 px gold rough-metal knot (32 training views, one HDR map) on this machine (issue 11).
-# camp_zipnerf at its default Zip-NeRF sizes (hash 2^21, 10 levels to 8192, 64/64/32 samples,
-# 6 multisamples), 1024 rays, 1 CPU device, measured on this machine (issue 11): the figures
-# `--base paper --throughput_only` is compared with (issue 11: nerfcast >= 1.5x, no reflections).
-CAMP_ZIPNERF_SIZES = {"train_rays_s": 89.9, "render_rays_s": 296.0}
 CAMP_QUOTED = "camp_zipnerf at cpu_small sizes, gold knot 64 px: 11.67 / 15.29 / 15.61 dB at 60 / 120 / 300 s (compile 58 s)"
+# camp_zipnerf at its default Zip-NeRF sizes (hash 2^21, 10 levels to 8192, 64/64/32 samples,
+# 6 multisamples), 1024 rays, 1 CPU device, measured side by side with nerfcast in issue 11: the
+# figures `--base paper --throughput_only` is compared with (target: nerfcast >= 1.5x, no reflections).
+CAMP_ZIPNERF_SIZES = {"train_rays_s": 89.9, "render_rays_s": 296.0}
 
 
 def make_scenes(out: Path, size: int, names, views: int) -> dict:
