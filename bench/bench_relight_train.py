@@ -62,12 +62,12 @@ def concrete(args, mesh_info):
   return part, batch
 
 
-def time_step(frames, per_device_batch=1, steps=3, config="tiny", compute_dtype=None, unet_fields=None):
+def time_step(frames, per_device_batch=1, steps=3, config="tiny", compute_dtype=None):
   from relight import sizing
   step, args, facts, mesh_info = sizing.unet_train_step(config=config, frames=frames,
                                                         image_size=32 if config == "tiny" else None,
                                                         per_device_batch=per_device_batch,
-                                                        compute_dtype=compute_dtype, unet_fields=unet_fields)
+                                                        compute_dtype=compute_dtype)
   t0 = time.perf_counter()
   compiled = step.lower(*args).compile()
   compile_s = time.perf_counter() - t0
