@@ -144,6 +144,10 @@ def build_manifest(root, num_shards: int = 1) -> dict:
   config = json.loads(config_path.read_text())["config"] if config_path.exists() else {}
   entries = []
   for marker_path in sorted(scenes_dir.glob(f"*/{COMPLETE_MARKER}")):
+    if marker_path.parent.name.startswith("."):
+      # A '.ID.*.tmp' folder holds its marker before the rename into place: a scene still being
+      # written (another shard's, or one a kill left), not a finished one. pathlib's '*' matches it.
+      continue
     try:
       m = json.loads(marker_path.read_text())
     except (OSError, json.JSONDecodeError) as e:

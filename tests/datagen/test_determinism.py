@@ -1,6 +1,7 @@
 """Determinism: same seed -> identical files; union of shards == unsharded run;
 a dataset job killed with SIGKILL and rerun completes with identical files."""
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -93,6 +94,15 @@ def test_union_of_shards_equals_unsharded_run(renderer, unsharded, tmp_path):
   assert load_manifest(root) == build_manifest(root, 2)
 
 
+def test_manifest_leaves_out_scenes_still_being_written(unsharded, tmp_path):
+  # Another shard's scene between its marker and its rename into place looks like this.
+  root = tmp_path / "copy"
+  shutil.copytree(unsharded, root)
+  first = load_manifest(unsharded)["scenes"][0]
+  shutil.copytree(root / first["path"], root / "scenes" / f".{Path(first['path']).name}.x1y2.tmp")
+  assert build_manifest(root) == load_manifest(unsharded)
+
+
 def test_dataset_config_mismatch_rejected(renderer, unsharded):
   from eval.errors import InputError
   other = DatasetConfig(**{**TINY, "seed": 8}, scene=SceneConfig(**TINY_SCENE))
@@ -101,6 +111,12 @@ def test_dataset_config_mismatch_rejected(renderer, unsharded):
 
 
 @pytest.mark.slow
+def finished_scenes(root):
+  """Scene folders renamed into place complete: a marker inside a hidden '.NAME.tmp' folder is a
+  scene still being written (the marker goes in last, then the rename), which a kill can leave."""
+  return [p for p in (root / "scenes").glob(f"*/{COMPLETE_MARKER}") if not p.parent.name.startswith(".")]
+
+
 def test_sigkill_mid_run_then_rerun_gives_identical_files(unsharded, tmp_path):
   root = tmp_path / "killed"
   cmd = [sys.executable, "-m", "datagen.cli", "dataset", "--out", str(root), "--no-progress"]
@@ -110,7 +126,7 @@ def test_sigkill_mid_run_then_rerun_gives_identical_files(unsharded, tmp_path):
   deadline = time.time() + 240
   try:
     while time.time() < deadline and proc.poll() is None:
-      if list((root / "scenes").glob(f"*/{COMPLETE_MARKER}")):
+      if finished_scenes(root):
         break
       time.sleep(0.02)
     assert proc.poll() is None, "job ended before it could be killed: " + proc.stderr.read().decode()[-2000:]
@@ -119,7 +135,7 @@ def test_sigkill_mid_run_then_rerun_gives_identical_files(unsharded, tmp_path):
   finally:
     if proc.poll() is None:
       proc.kill()
-  done_before = len(list((root / "scenes").glob(f"*/{COMPLETE_MARKER}")))
+  done_before = len(finished_scenes(root))
   assert 1 <= done_before < 4
   out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
   assert out.returncode == 0, out.stderr[-3000:]

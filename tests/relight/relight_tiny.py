@@ -35,10 +35,12 @@ TINY_VAE = VAEConfig(**TINY_VAE_ARGS)
 
 # The trainer tests' run: VAE 2 steps, then N=2 for 5 steps, then N=4 for 5 steps (long enough
 # for test_checkpoint to signal a run in stage 1 and kill it in stage 2; conftest.tiny_run runs it once).
+# A checkpoint every 4 steps, plus those at each stage end: an orbax save of the tiny state takes
+# ~1.5 s on 2 cores, more than a step, and the runs of these tests made one every 2.
 TINY_LR = 3e-3  # every stage's
 TINY_RUN = dict(stages=[{"frames": 2, "steps": 5, "lr": TINY_LR}, {"frames": 4, "steps": 5, "lr": TINY_LR}],
                 vae_stage={"steps": 2, "lr": TINY_LR, "frames": 2}, batch_size=8, image_size=16,
-                ema_decay=0.9, checkpoint_every=2, progress=False, seed=3,
+                ema_decay=0.9, checkpoint_every=4, progress=False, seed=3,
                 unet_config=TINY_UNET, vae_config=TINY_VAE)
 STAGE1_END = TINY_RUN["vae_stage"]["steps"] + TINY_RUN["stages"][0]["steps"]  # 7
 TOTAL_STEPS = STAGE1_END + TINY_RUN["stages"][1]["steps"]  # 12

@@ -1,5 +1,5 @@
 """Checkpoints of a real run (the real UNet and VAE, tiny): SIGTERM writes a checkpoint
-(with the data-iterator state) and exits; the run resumes in a process with fewer devices
+(with the data-iterator state) and exits; the run resumes on a mesh of fewer devices
 (its own resume path, re-laid out on the smaller mesh), survives a kill -9 there, and
 resumed again trains as the uninterrupted run did."""
 import json
@@ -29,13 +29,11 @@ def dataset(tiny_dataset):
   return tiny_dataset
 
 
-def launch(out, dataset, delay="0", devices=None, run=None):
-  """The train CLI on `run` in a subprocess (with `devices` CPU devices if given)."""
+def launch(out, dataset, delay="0", run=None):
+  """The train CLI on `run` in a subprocess."""
   cmd = [sys.executable, RUNNER, "--out", str(out), "--gin_bindings",
          *relight_tiny.gin_bindings(dataset, **(run or {}))]
   env = dict(os.environ, RELIGHT_TEST_BATCH_DELAY=delay)
-  if devices is not None:
-    env["JAX_NUM_CPU_DEVICES"] = str(devices)
   return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -53,13 +51,16 @@ def wait_for_rows(proc, out, rows, timeout=240):
 
 
 def test_sigterm_checkpoints_then_kill9_and_resume_on_another_device_count(dataset, tiny_run, tmp_path):
-  """SIGTERM on 2 devices: a checkpoint with the data-iterator state, exit 0. The same folder
-  resumed by the train CLI in a process with 1 device (its own resume path, re-laid out on
-  the smaller mesh) is killed with kill -9 mid-way; resumed once more, it trains to the last
-  step as the shared 1-device run (conftest.tiny_run, never signalled) did."""
+  """SIGTERM on a 2-device mesh: a checkpoint with the data-iterator state, exit 0. The same
+  folder resumed by the train CLI on a 1-device mesh (its own resume path, re-laid out on the
+  smaller mesh) is killed with kill -9 mid-way; resumed once more, it trains to the last step as
+  the shared 1-device run (conftest.tiny_run, never signalled) did.
+
+  The processes have the test's device count (8), so the 1-device programs are the shared run's,
+  read from the run's persistent compilation cache instead of compiled again: a process's device
+  count is part of a cache entry's key."""
   out = tmp_path / "term"
-  all_devices = dict(num_devices=None)  # the mesh is every device the process has
-  proc = launch(out, dataset, delay="0.15", devices=2, run=all_devices)
+  proc = launch(out, dataset, delay="0.15", run=dict(num_devices=2))
   wait_for_rows(proc, out, 5)
   proc.send_signal(signal.SIGTERM)
   _, err = proc.communicate(timeout=120)
@@ -75,7 +76,7 @@ def test_sigterm_checkpoints_then_kill9_and_resume_on_another_device_count(datas
   assert record["stage"] == (0 if step <= 2 else 1)
 
   # Resumed on 1 device, then kill -9: no exit path runs, nothing is written at the kill.
-  proc = launch(out, dataset, delay="0.15", devices=1, run=all_devices)
+  proc = launch(out, dataset, delay="0.15", run=dict(num_devices=1))
   wait_for_rows(proc, out, step + 3)
   proc.send_signal(signal.SIGKILL)
   _, err = proc.communicate(timeout=60)
@@ -85,7 +86,7 @@ def test_sigterm_checkpoints_then_kill9_and_resume_on_another_device_count(datas
   assert step + 3 <= killed_at < TOTAL
   assert json.loads((out / "run.json").read_text())["stopped"] == "SIGTERM"  # still the first run's
 
-  proc = launch(out, dataset, devices=1, run=all_devices)
+  proc = launch(out, dataset, run=dict(num_devices=1))
   _, err = proc.communicate(timeout=300)
   assert proc.returncode == 0, err[-3000:]
   resumed_from = int(re.search(r"resumed from step (\d+)", err).group(1))
