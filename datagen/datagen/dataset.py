@@ -134,6 +134,15 @@ def render_dataset(config, out_dir, shard: int = 0, num_shards: int = 1, *, rend
   return write_manifest(root, num_shards)
 
 
+def complete_markers(scenes_dir: Path) -> list[Path]:
+  """The completion markers of the scenes renamed into place, sorted.
+
+  A '.ID.*.tmp' folder holds its marker before the rename: a scene still being written
+  (another shard's, or one a kill left), not a finished one. pathlib's '*' matches it.
+  """
+  return sorted(p for p in Path(scenes_dir).glob(f"*/{COMPLETE_MARKER}") if not p.parent.name.startswith("."))
+
+
 def build_manifest(root, num_shards: int = 1) -> dict:
   """The manifest of every complete scene under root/scenes (sorted by index)."""
   root = Path(root)
@@ -143,11 +152,7 @@ def build_manifest(root, num_shards: int = 1) -> dict:
   config_path = root / CONFIG_FILE
   config = json.loads(config_path.read_text())["config"] if config_path.exists() else {}
   entries = []
-  for marker_path in sorted(scenes_dir.glob(f"*/{COMPLETE_MARKER}")):
-    if marker_path.parent.name.startswith("."):
-      # A '.ID.*.tmp' folder holds its marker before the rename into place: a scene still being
-      # written (another shard's, or one a kill left), not a finished one. pathlib's '*' matches it.
-      continue
+  for marker_path in complete_markers(scenes_dir):
     try:
       m = json.loads(marker_path.read_text())
     except (OSError, json.JSONDecodeError) as e:

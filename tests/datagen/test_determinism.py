@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from datagen.config import DatasetConfig, SceneConfig
-from datagen.dataset import build_manifest, load_manifest, plan, render_dataset, write_manifest
-from datagen.scene_writer import COMPLETE_MARKER, write_scene
+from datagen.dataset import build_manifest, complete_markers, load_manifest, plan, render_dataset, write_manifest
+from datagen.scene_writer import write_scene
 from eval.scene import load_scene, load_split
 
 # module-scoped renders: keep this module on one xdist worker (make test uses --dist loadgroup)
@@ -111,12 +111,6 @@ def test_dataset_config_mismatch_rejected(renderer, unsharded):
 
 
 @pytest.mark.slow
-def finished_scenes(root):
-  """Scene folders renamed into place complete: a marker inside a hidden '.NAME.tmp' folder is a
-  scene still being written (the marker goes in last, then the rename), which a kill can leave."""
-  return [p for p in (root / "scenes").glob(f"*/{COMPLETE_MARKER}") if not p.parent.name.startswith(".")]
-
-
 def test_sigkill_mid_run_then_rerun_gives_identical_files(unsharded, tmp_path):
   root = tmp_path / "killed"
   cmd = [sys.executable, "-m", "datagen.cli", "dataset", "--out", str(root), "--no-progress"]
@@ -126,7 +120,7 @@ def test_sigkill_mid_run_then_rerun_gives_identical_files(unsharded, tmp_path):
   deadline = time.time() + 240
   try:
     while time.time() < deadline and proc.poll() is None:
-      if finished_scenes(root):
+      if complete_markers(root / "scenes"):  # none yet while the folder does not exist
         break
       time.sleep(0.02)
     assert proc.poll() is None, "job ended before it could be killed: " + proc.stderr.read().decode()[-2000:]
@@ -135,7 +129,7 @@ def test_sigkill_mid_run_then_rerun_gives_identical_files(unsharded, tmp_path):
   finally:
     if proc.poll() is None:
       proc.kill()
-  done_before = len(finished_scenes(root))
+  done_before = len(complete_markers(root / "scenes"))
   assert 1 <= done_before < 4
   out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
   assert out.returncode == 0, out.stderr[-3000:]
