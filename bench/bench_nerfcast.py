@@ -2,7 +2,7 @@
 
   python bench/bench_nerfcast.py [--quick] [--budgets 30,60,120,180] [--size 64] [--views 64]
       [--variants full,no_reflections] [--scenes diffuse,shiny] [--profile] [--out runs/bench_nerfcast]
-      [--overwrite]
+      [--step_marks 200,350,500,650] [--overwrite]
   python bench/bench_nerfcast.py --skip_rules [--rule_budgets 30,60,90,120] [--rule_seeds 0,1]  # part 4 only
   python bench/bench_nerfcast.py --base paper --throughput_only --scenes diffuse --steps 5 \
       --gin_bindings 'TrainConfig.render_chunk = 4096'  # part 1 at Zip-NeRF sizes, beside camp_zipnerf
@@ -10,7 +10,10 @@
 Scenes (rendered once by datagen, 256 samples per pixel): "diffuse" is the
 built-in `diffuse_demo` (matte, one light), fitted on its own images; "shiny"
 is the built-in `shiny_demo` (glossy blob and gold torus), fitted on its
-`relit_gt` images (every view under the reference lighting); "standard" is
+`relit_gt` images (every view under the reference lighting); "mirror" is the
+built-in `mirror_demo` (the same shapes as perfect mirrors under one sun and sky,
+fitted on its own images: sharp reflections of the sky, the horizon and of each
+other, which shiny_demo's soft studio light does not give); "standard" is
 eval's analytic toy sphere. `--views` training views each (issue 11: 16-64).
 Part 1 (throughput, 1 device, the cpu_small model): train and render rays/s per
 variant, the ratio to no_reflections measured in the same process, and render
@@ -20,7 +23,8 @@ samples, 6 multisamples) and prints the ratios to camp_zipnerf's figures at the
 same sizes, quoted from a measured run (camp is not installed here).
 Part 2 (error against run time): each variant trained on each scene; at each
 budget of training seconds (compilation included, evaluation excluded) all test
-views are scored (PSNR, SSIM, LPIPS-alex). Prints the table beside the targets
+views are scored (PSNR, SSIM, LPIPS-alex); with `--step_marks` at step counts
+instead (PSNR per step, which a shared machine's load does not change). Prints the table beside the targets
 and the camp_zipnerf figures quoted from a measured run, and writes CSV.
 Part 3 (`--profile`): the step's milliseconds as cpu_small's speed-ups are
 undone one at a time (a profile by stage, by ablation), with the ratio to the
@@ -68,8 +72,8 @@ def _parse_variant(variant: str, extra_bindings=()):
                       ["TrainConfig.num_devices = 1", *extra_bindings])
 
 
-BUILTIN_OF = {"diffuse": "diffuse_demo", "shiny": "shiny_demo"}
-IMAGE_SET_OF = {"diffuse": None, "shiny": "relit_gt", "standard": None}
+BUILTIN_OF = {"diffuse": "diffuse_demo", "shiny": "shiny_demo", "mirror": "mirror_demo"}
+IMAGE_SET_OF = {"diffuse": None, "shiny": "relit_gt", "mirror": None, "standard": None}
 # Issue 11's targets: test PSNR within 3 minutes of training on 2 cores.
 TARGET_PSNR = {"diffuse": 30.0, "shiny": 28.0}
 # camp_zipnerf scaled to cpu_small's sizes, same scoring, measured side by side with nerfcast on
@@ -187,11 +191,11 @@ def profile(scene: Path, variant: str, batch: int, steps: int, extra, image_set)
 
 
 def train_to_budgets(scene: Path, scene_name: str, variant: str, budgets, image_set, extra,
-                     skip_config=None, label: str | None = None) -> tuple[list[dict], list[str]]:
+                     skip_config=None, label: str | None = None, unit: str = "s") -> tuple[list[dict], list[str]]:
   """Trains one run, scoring all test views (PSNR, SSIM, LPIPS) each time its training
-  seconds (compilation included, evaluation excluded) pass a budget. Returns (one row per
-  budget, each with steady train rays/s, render rays/s, ms per step and compile seconds;
-  the skip messages the run logged)."""
+  seconds (compilation included, evaluation excluded; unit "s") or its steps (unit "steps")
+  pass a budget. Returns (one row per budget, each with steady train rays/s, render rays/s,
+  ms per step and compile seconds; the skip messages the run logged)."""
   import jax
   from nerfcast import data as data_lib
   from nerfcast import train as train_lib
@@ -208,13 +212,13 @@ def train_to_budgets(scene: Path, scene_name: str, variant: str, budgets, image_
     dt = time.perf_counter() - t0
     train_seconds += dt
     first_step = first_step or dt  # the compiling step
-    if train_seconds >= pending[0]:
+    if (train_seconds if unit == "s" else trainer.step) >= pending[0]:
       budget = pending.pop(0)
       m = trainer.evaluate(lpips=True)
-      rows.append({"scene": scene_name, "variant": label, "budget_s": budget, "step": trainer.step,
+      rows.append({"scene": scene_name, "variant": label, f"budget_{unit}": budget, "step": trainer.step,
                    "train_seconds": round(train_seconds, 1), **{k: round(v, 4) for k, v in m.items()},
                    "skips": "; ".join(s.split(":")[0] for s in trainer.skips)})
-      print(f"{scene_name:9s} {label:22s} {budget:6.0f}s step {trainer.step:6d} "
+      print(f"{scene_name:9s} {label:22s} {budget:6.0f}{unit} step {trainer.step:6d} "
             f"PSNR {m['psnr']:6.2f} SSIM {m['ssim']:.3f} LPIPS {m.get('lpips', float('nan')):.3f}", flush=True)
   # Steady-state throughput of this very run (compiled by now).
   steady = config.batch_size * (trainer.step - 1) / max(train_seconds - first_step, 1e-9)
@@ -229,14 +233,15 @@ def train_to_budgets(scene: Path, scene_name: str, variant: str, budgets, image_
   return rows, list(trainer.skips)
 
 
-def psnr_vs_time(scenes: dict, variants, budgets, image_set, extra) -> list[dict]:
-  """image_set: None for each scene's own (IMAGE_SET_OF), else that set for every scene."""
+def psnr_vs_time(scenes: dict, variants, budgets, image_set, extra, unit: str = "s") -> list[dict]:
+  """image_set: None for each scene's own (IMAGE_SET_OF), else that set for every scene.
+  unit "steps": budgets are step counts (PSNR per step does not depend on the machine's load)."""
   rows = []
   for scene_name, scene in scenes.items():
     scene_set = image_set if image_set is not None else IMAGE_SET_OF.get(scene_name)
     for variant in variants:
-      rows += train_to_budgets(scene, scene_name, variant, budgets, scene_set, extra)[0]
-  summarize(rows, budgets)
+      rows += train_to_budgets(scene, scene_name, variant, budgets, scene_set, extra, unit=unit)[0]
+  summarize(rows, budgets, unit)
   return rows
 
 
@@ -315,29 +320,34 @@ def skip_rules(scenes: dict, budgets, extra, seeds=(0,)) -> list[dict]:
   return table
 
 
-def summarize(rows, budgets) -> None:
+def summarize(rows, budgets, unit: str = "s") -> None:
   """One table: PSNR per budget per (scene, variant), the target, and full's gain over no_reflections."""
   cache = os.environ.get("JAX_COMPILATION_CACHE_DIR")
-  print(f"\n== time to quality: test PSNR (dB) at training seconds (compile + first step counted; "
-        f"persistent compilation cache: {cache or 'off'})")
-  head = " ".join(f"{b:>7.0f}s" for b in budgets)
+  if unit == "s":
+    print(f"\n== time to quality: test PSNR (dB) at training seconds (compile + first step counted; "
+          f"persistent compilation cache: {cache or 'off'})")
+  else:
+    print("\n== test PSNR (dB) at training steps (ms/step is the run's own: equal time is steps x ms/step)")
+  head = " ".join(f"{b:>7.0f}s" if unit == "s" else f"{int(b):>8d}" for b in budgets)
   print(f"{'scene':9s} {'variant':22s} {head}  {'compile':>7s}  target")
   by = {}
   for r in rows:
-    by.setdefault((r["scene"], r["variant"]), {})[r["budget_s"]] = r
+    by.setdefault((r["scene"], r["variant"]), {})[r[f"budget_{unit}"]] = r
   for (scene, variant), cells in by.items():
     vals = " ".join(f"{cells[b]['psnr']:8.2f}" if b in cells else f"{'-':>8s}" for b in budgets)
-    target = TARGET_PSNR.get(scene)
+    target = TARGET_PSNR.get(scene) if unit == "s" else None
     best = max((cells[b]["psnr"] for b in budgets if b in cells and b <= 180), default=float("nan"))
     verdict = "" if target is None else f">= {target:.0f} in 180 s: {'met' if best >= target else 'NOT met'} ({best:.2f})"
-    compile_s = next(iter(cells.values())).get("compile_s", float("nan"))
-    print(f"{scene:9s} {variant:22s} {vals}  {compile_s:6.1f}s  {verdict}")
+    first = next(iter(cells.values()))
+    compile_s = first.get("compile_s", float("nan"))
+    note = verdict or f"{first.get('ms_step', float('nan'))} ms/step"
+    print(f"{scene:9s} {variant:22s} {vals}  {compile_s:6.1f}s  {note}")
   for scene in {s for s, _ in by}:
     full, base = by.get((scene, "full")), by.get((scene, "no_reflections"))
     if full and base:
       gains = " ".join(f"{full[b]['psnr'] - base[b]['psnr']:+8.2f}" if b in full and b in base else f"{'-':>8s}"
                        for b in budgets)
-      print(f"{scene:9s} {'full - no_reflections':22s} {gains}  (target on shiny: >= +1 dB from 60 s)")
+      print(f"{scene:9s} {'full - no_reflections':22s} {gains}  (target on shiny scenes: >= +1 dB from 60 s)")
   print(f"quoted baseline: {CAMP_QUOTED}")
 
 
@@ -346,6 +356,9 @@ def main(argv=None) -> int:
   parser.add_argument("--quick", action="store_true",
                       help="short check: tiny model, 16x16 standard scene, full vs no_reflections, 1 s and 2 s budgets")
   parser.add_argument("--budgets", default="30,60,120,180", help="training-second marks, comma-separated")
+  parser.add_argument("--step_marks", default=None, type=_step_marks,
+                      help="part 2 at these step counts instead of seconds (e.g. 200,350,500,650): PSNR per "
+                           "step, which a loaded machine does not change")
   parser.add_argument("--size", type=int, default=64)
   parser.add_argument("--views", type=int, default=64, help="training views per scene")
   parser.add_argument("--variants", default="full,no_reflections")
@@ -374,6 +387,17 @@ def main(argv=None) -> int:
   args.command = list(sys.argv[1:] if argv is None else argv)
   from eval.errors import run_cli
   return run_cli(lambda: _run(args))
+
+
+def _step_marks(text: str) -> list[int]:
+  """'200,350' -> [200, 350] (argparse type: a bad list is a usage error naming the option)."""
+  try:
+    marks = sorted(int(x) for x in text.split(","))
+  except ValueError:
+    raise argparse.ArgumentTypeError(f"expected step counts separated by commas, got {text!r}") from None
+  if not marks or marks[0] < 1:
+    raise argparse.ArgumentTypeError(f"step counts must be >= 1, got {text!r}")
+  return marks
 
 
 def claim_out(out: Path, overwrite: bool, command) -> None:
@@ -423,14 +447,19 @@ def _run(args) -> int:
     profile(scenes[first], variants[0], batch, max(steps, 5), extra, first_set)
   if args.throughput_only:
     return 0
-  print(f"\n== test PSNR against training seconds ({size}x{size}, {args.views} training views)")
-  rows = psnr_vs_time(scenes, variants, budgets, args.image_set, extra)
+  unit = "s" if args.step_marks is None else "steps"
+  if unit == "steps":
+    budgets = [1, 2] if args.quick else args.step_marks
+  print(f"\n== test PSNR against training {'seconds' if unit == 's' else 'steps'} ({size}x{size}, "
+        f"{args.views} training views)")
+  rows = psnr_vs_time(scenes, variants, budgets, args.image_set, extra, unit)
   from eval.atomic import atomic_path
-  with atomic_path(out / "psnr_vs_time.csv") as tmp, open(tmp, "w", newline="") as f:
+  csv_name = "psnr_vs_time.csv" if unit == "s" else "psnr_vs_steps.csv"
+  with atomic_path(out / csv_name) as tmp, open(tmp, "w", newline="") as f:
     writer = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
     writer.writeheader()
     writer.writerows(rows)
-  print(f"\nwrote {out / 'psnr_vs_time.csv'}")
+  print(f"\nwrote {out / csv_name}")
   return 0
 
 

@@ -501,6 +501,8 @@ CASES = [
     # benches that write a folder
     ("bench-nerfcast-out-user", BN, ["--out", "{user}"], "user", ["{user}", "--overwrite"]),
     ("bench-nerfcast-out-file", BN, ["--out", "{file}"], "file", ["{file}", "not a folder"]),
+    ("bench-nerfcast-step-marks", BN, ["--step_marks", "200,x", "--out", "{missing}"], "missing",
+     ["--step_marks", "'200,x'"]),
     ("bench-relight-quality-out-user", BQ, ["--checkpoint", str(SHIPPED_EXPORT), "--out", "{user}"], "user",
      ["{user}", "--overwrite"]),
 ]

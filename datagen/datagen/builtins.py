@@ -8,7 +8,7 @@ import dataclasses
 
 from datagen.config import SceneConfig
 
-BUILTINS = ("shiny_demo", "diffuse_demo", "mirror_sphere")
+BUILTINS = ("shiny_demo", "diffuse_demo", "mirror_sphere", "mirror_demo")
 
 
 def builtin_config(name: str, size: int = 64, **overrides) -> SceneConfig:
@@ -22,6 +22,13 @@ def builtin_config(name: str, size: int = 64, **overrides) -> SceneConfig:
     # The demo's shapes in matte paint under one light: the diffuse reference of nerfcast's bench.
     cfg = SceneConfig(name="diffuse_demo", asset="builtin:diffuse_demo", num_train=16, num_test=8,
                       resolution=size, spp=256, lights=("studio",), single_light=True, augment=False,
+                      extra_sets=())
+  elif name == "mirror_demo":
+    # The demo's shapes as perfect mirrors under one sun and sky, every frame lit alike: what the
+    # surfaces show is the sky, the horizon, the ground and each other (near-field reflections),
+    # the case cone casting exists for; shiny_demo's soft studio light makes its highlights broad.
+    cfg = SceneConfig(name="mirror_demo", asset="builtin:shiny_demo", mirror=True, num_train=16, num_test=8,
+                      resolution=size, spp=256, lights=("sunsky",), single_light=True, augment=False,
                       extra_sets=())
   elif name == "mirror_sphere":
     cfg = SceneConfig(name="mirror_sphere", asset="mirror_sphere", num_train=16, num_test=8, resolution=size,

@@ -86,6 +86,34 @@ def test_mirror_sphere_matches_numpy_reflection_lookup(mirror_scene):
     assert wrong_err > 3 * err, (err, wrong_err)
 
 
+def test_mirror_demo_shows_its_map_reflected_about_the_rendered_normals(renderer, tmp_path):
+  """The built-in mirror_demo: every part a perfect mirror, every frame under one map. Where a
+  view ray meets the object, the pixel is the map looked up along the ray reflected about the
+  rendered shading normal (most reflected rays leave the object; those that meet it again show
+  the other part, so the median is compared). Negative control: the unreflected ray."""
+  import datagen
+  scene = load_scene(datagen.builtin_scene("mirror_demo", tmp_path / "m", size=32, num_train=2, num_test=1,
+                                           spp=16, renderer=renderer).root)
+  assert scene.material_class == "shiny" and scene.lit_alike("train") and len(scene.illuminations) == 1
+  assert all(p["material"]["kind"] == "mirror" for p in scene.provenance["asset"]["parts"])
+  env = envmaps.load_envmap(scene.path(scene.illuminations[scene.reference.illumination]["map"]))
+  for frame in scene.frames:
+    rgb = imageio.read_image(scene.path(frame.aovs["linear"]))[..., :3]
+    n = imageio.read_image(scene.path(frame.aovs["normal"]))[..., :3]
+    rays = eval_cameras.pixel_rays(frame.intrinsics.matrix()[None], frame.camera_to_world[None],
+                                   frame.intrinsics.height, frame.intrinsics.width)
+    d = rays["directions"][0].astype(np.float64)
+    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    hit = np.linalg.norm(n, axis=-1) > 0.5
+    cos = -np.sum(d * n, -1)
+    sel = hit & (cos > 0.5)
+    reflected = d - 2 * np.sum(d * n, -1, keepdims=True) * n
+    rel = lambda ref: np.median(np.abs(rgb[sel] - ref[sel]).mean(-1) / (ref[sel].mean(-1) + 1e-3))
+    err, wrong = rel(envmaps.lookup(env, reflected)), rel(envmaps.lookup(env, d))
+    assert sel.sum() > 50 and err < 0.1, err
+    assert wrong > 3 * err, (err, wrong)
+
+
 def test_envmap_rotation_equals_inverse_rotation_of_object_and_camera(renderer):
   """Rotating the map by phi about +Z == rotating object and camera by -phi."""
   asset = assets.procedural_asset(11, "composite", material_kinds=("diffuse",))
