@@ -48,18 +48,27 @@ def test_diffuse_sphere_under_constant_map_is_albedo_times_radiance(renderer, tm
     assert np.all(rgb[alpha == 0] == 0)
 
 
+def _pixel_rays(c2w, intr):
+  """(origins, unit directions) [H, W, 3] in float64 of the rays through the pixel centres."""
+  rays = eval_cameras.pixel_rays(intr.matrix()[None], c2w[None], intr.height, intr.width)
+  return rays["origins"][0].astype(np.float64), rays["directions"][0].astype(np.float64)
+
+
+def _reflect(d, n):
+  """d mirrored about the plane of unit normal n, [..., 3]."""
+  return d - 2 * np.sum(d * n, -1, keepdims=True) * n
+
+
 def _mirror_sphere_reference(env, c2w, intr):
   """Numpy: ray through each pixel centre, unit sphere hit, reflect, envmaps.lookup."""
-  rays = eval_cameras.pixel_rays(intr.matrix()[None], c2w[None], intr.height, intr.width)
-  o, d = rays["origins"][0].astype(np.float64), rays["directions"][0].astype(np.float64)
+  o, d = _pixel_rays(c2w, intr)
   b = np.sum(o * d, -1)
   disc = b * b - (np.sum(o * o, -1) - 1.0)
   hit = disc > 0
   t = -b - np.sqrt(np.maximum(disc, 0))
   n = o + t[..., None] * d
-  r = d - 2 * np.sum(d * n, -1, keepdims=True) * n
   cos = -np.sum(d * n, -1)
-  return envmaps.lookup(env, r), hit, cos
+  return envmaps.lookup(env, _reflect(d, n)), hit, cos
 
 
 @pytest.fixture(scope="module")
@@ -100,16 +109,12 @@ def test_mirror_demo_shows_its_map_reflected_about_the_rendered_normals(renderer
   for frame in scene.frames:
     rgb = imageio.read_image(scene.path(frame.aovs["linear"]))[..., :3]
     n = imageio.read_image(scene.path(frame.aovs["normal"]))[..., :3]
-    rays = eval_cameras.pixel_rays(frame.intrinsics.matrix()[None], frame.camera_to_world[None],
-                                   frame.intrinsics.height, frame.intrinsics.width)
-    d = rays["directions"][0].astype(np.float64)
-    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    _, d = _pixel_rays(frame.camera_to_world, frame.intrinsics)
     hit = np.linalg.norm(n, axis=-1) > 0.5
     cos = -np.sum(d * n, -1)
     sel = hit & (cos > 0.5)
-    reflected = d - 2 * np.sum(d * n, -1, keepdims=True) * n
     rel = lambda ref: np.median(np.abs(rgb[sel] - ref[sel]).mean(-1) / (ref[sel].mean(-1) + 1e-3))
-    err, wrong = rel(envmaps.lookup(env, reflected)), rel(envmaps.lookup(env, d))
+    err, wrong = rel(envmaps.lookup(env, _reflect(d, n))), rel(envmaps.lookup(env, d))
     assert sel.sum() > 50 and err < 0.1, err
     assert wrong > 3 * err, (err, wrong)
 
