@@ -297,7 +297,8 @@ def _tube(curve: np.ndarray, radius: float, sides: int = 12) -> tuple[np.ndarray
   i, j = np.meshgrid(np.arange(n), np.arange(sides), indexing="ij")
   a, b = i * sides + j, ((i + 1) % n) * sides + j
   c, d = ((i + 1) % n) * sides + (j + 1) % sides, i * sides + (j + 1) % sides
-  faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+  # Wound counter-clockwise seen from outside, so the face (and vertex) normals point out of the tube.
+  faces = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)])
   return verts.reshape(-1, 3), faces
 
 

@@ -30,6 +30,10 @@ background exactly and have nothing to learn). The hull is carved (and grown by 
 voxel for marching) once per SceneData; given `hull_cache` (a run's `hull.npz`) it
 is read from there when the file's key matches the masks, cameras, box and
 settings, and `save_hull_cache()` writes a freshly carved one there.
+
+Hull normals (`set_hull_normals(True)`, for a model with `hull_normal_prior`): every
+ray that meets the hull also carries `hull_normals` [..., 3], the outward normal of
+the smoothed hull where it enters (nerfcast.hull.hull_normals); zero for the others.
 """
 from __future__ import annotations
 
@@ -136,6 +140,7 @@ class SceneData:
     self._hull_grids = None  # (occupancy, grown), made once
     self._hull_unsaved = False
     self.hull_carved = False  # whether this load carved the hull (False: none, or read from the cache)
+    self.with_hull_normals = False  # whether rays carry `hull_normals` (set_hull_normals)
     self.scene = scene_lib.load_scene(scene_dir)
     self.center, self.radius = bounding_sphere(self.scene)
     train = scene_lib.load_split(self.scene, "train", image_set=self.config.image_set,
@@ -215,7 +220,22 @@ class SceneData:
     near, far = hull_lib.hull_intervals(self._hull_grown, *self.box(), rays["origins"].reshape(-1, 3),
                                         rays["directions"].reshape(-1, 3), rays["near"].reshape(-1, 1),
                                         rays["far"].reshape(-1, 1))
-    return {**rays, "near": near.reshape(lead + (1,)), "far": far.reshape(lead + (1,))}
+    out = {**rays, "near": near.reshape(lead + (1,)), "far": far.reshape(lead + (1,))}
+    if self.with_hull_normals:
+      hit = far[:, 0] > near[:, 0]
+      normals = np.zeros((len(hit), 3), np.float32)
+      normals[hit] = hull_lib.hull_normals(self.hull, *self.box(), rays["origins"].reshape(-1, 3)[hit],
+                                           rays["directions"].reshape(-1, 3)[hit], near[hit], far[hit])
+      out["hull_normals"] = normals.reshape(lead + (3,))
+    return out
+
+  def set_hull_normals(self, enabled: bool) -> None:
+    """Whether rays carry `hull_normals` (recomputes the rays when that changes)."""
+    if enabled and self.hull is None:
+      raise ValueError("SceneData.set_hull_normals: this scene has no visual hull (no masks, or hull_resolution = 0)")
+    if bool(enabled) != self.with_hull_normals:
+      self.with_hull_normals = bool(enabled)
+      self.set_bounded(self.bounded)
 
   def turntable_rays(self, num_frames: int, height: int | None = None, width: int | None = None) -> dict:
     """Rays [F, H, W, ...] of cameras orbiting the bounds centre about world up.

@@ -174,3 +174,68 @@ def write_cache(path, key: str, occupancy) -> None:
   with atomic_path(path) as tmp:
     with open(tmp, "wb") as f:
       np.savez(f, key=np.asarray(key), occupancy=np.asarray(occupancy, bool))
+
+
+def _blur(volume: np.ndarray, sigma: float) -> np.ndarray:
+  """Separable Gaussian blur of [R, R, R] (zero outside the box), sigma in voxels."""
+  radius = max(int(np.ceil(3 * sigma)), 1)
+  x = np.arange(-radius, radius + 1, dtype=np.float64)
+  kernel = np.exp(-0.5 * (x / sigma) ** 2)
+  kernel /= kernel.sum()
+  out = np.asarray(volume, np.float64)
+  for axis in range(3):
+    padded = np.pad(out, [(radius, radius) if a == axis else (0, 0) for a in range(3)])
+    out = sum(w * np.take(padded, np.arange(i, i + out.shape[axis]), axis=axis) for i, w in enumerate(kernel))
+  return out
+
+
+def _trilinear(volume: np.ndarray, idx: np.ndarray) -> np.ndarray:
+  """volume [R, R, R, ...] at continuous voxel coordinates idx [P, 3] (centre of voxel i at i;
+  clamped at the border) -> [P, ...]."""
+  res = np.asarray(volume.shape[:3])
+  idx = np.clip(idx, 0, res - 1)
+  i0 = np.minimum(np.floor(idx).astype(np.int64), res - 2)
+  f = idx - i0
+  out = 0.0
+  for corner in np.ndindex(2, 2, 2):
+    c = np.asarray(corner)
+    w = np.prod(np.where(c == 1, f, 1 - f), -1)
+    v = volume[i0[:, 0] + c[0], i0[:, 1] + c[1], i0[:, 2] + c[2]]
+    out = out + (w.reshape((-1,) + (1,) * (v.ndim - 1)) * v)
+  return out
+
+
+def hull_normals(occupancy, box_min, box_max, origins, directions, near, far, sigma: float = 1.5,
+                 chunk: int = 16384) -> np.ndarray:
+  """Outward unit normals [P, 3] of the smoothed hull where each ray enters it (zero: no entry).
+
+  The occupancy [R, R, R] is blurred by a Gaussian of `sigma` voxels; a ray enters
+  where the blur first exceeds 1/2, marched from `near` (rays already narrowed by
+  `hull_intervals`, so the crossing lies within a few voxels) at a quarter voxel; its
+  normal is -grad(blur) there. Carving's facets are a voxel or two wide, so the blur
+  is what makes these normals follow the object's silhouettes rather than the voxels.
+  """
+  lo, hi = np.asarray(box_min, np.float64), np.asarray(box_max, np.float64)
+  res = np.asarray(np.shape(occupancy))
+  cell = (hi - lo) / res
+  blur = _blur(np.asarray(occupancy, np.float64), sigma)
+  grad = np.stack(np.gradient(blur, *cell), -1)  # [R, R, R, 3]
+  step = 0.25 * float(np.min(cell))
+  num = int(np.ceil(6 * (sigma + 1) / 0.25))  # the crossing is within ~sigma + 1 voxels of near
+  near = np.asarray(near, np.float64).reshape(-1)
+  far = np.asarray(far, np.float64).reshape(-1)
+  out = np.zeros((len(near), 3), np.float32)
+  for s in range(0, len(near), chunk):
+    sl = slice(s, s + chunk)
+    t = near[sl, None] + np.arange(num) * step  # [C, K]
+    pts = origins[sl, None, :].astype(np.float64) + t[..., None] * directions[sl, None, :]
+    idx = ((pts - lo) / cell - 0.5).reshape(-1, 3)
+    inside = (t < far[sl, None]) & (_trilinear(blur, idx).reshape(t.shape) > 0.5)
+    hit = inside.any(-1)
+    first = np.argmax(inside, -1)
+    p = pts[np.arange(len(t)), first]
+    g = _trilinear(grad, (p - lo) / cell - 0.5)
+    norm = np.linalg.norm(g, axis=-1, keepdims=True)
+    n = -g / np.maximum(norm, 1e-12)
+    out[sl] = np.where(hit[:, None] & (norm > 0), n, 0.0).astype(np.float32)
+  return out

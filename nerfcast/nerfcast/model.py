@@ -16,6 +16,8 @@ Pipeline of one batch of rays (see docs/nerfcast_model.md for the figure):
      otherwise Ref-NeRF's image-independent normalize(Linear(b)).
    Both read b through a stop-gradient (`normal_head_geometry_grad`): the
    steep gradient of enc(d') w.r.t. the normals must not reach the geometry.
+   With `hull_normal_prior` the head's output is a residual on the ray's hull
+   normal: n = normalize(n_hull + normal_residual_scale * head(...)).
 3. Everything is volume-rendered per ray. At the expected termination point
    x = o + depth d with rendered predicted normal n: d' = d - 2 (n.d) n.
 4. Cone casting (reflections and cast_reflections): K = `num_cone_rays`
@@ -38,8 +40,10 @@ Pipeline of one batch of rays (see docs/nerfcast_model.md for the figure):
    bottlenecks and accumulations are averaged over K and decoded, with the
    encoding of d' and the roughness, into the reflected colour.
 5. Colour: specular = beta * reflected + (1 - beta) * view-dependent MLP
-   ([b, enc(d'), n.d, roughness]), beta a rendered learned blend (paper
-   silent; starts at sigmoid(`blend_bias`) so the view branch leads early); rgb = clip(diffuse + tint * specular + (1 - acc) * background).
+   ([b, enc(d'), n.d, roughness], plus enc(d) with `view_mlp_view_direction`),
+   beta a rendered learned blend (paper silent; starts at sigmoid(`blend_bias`)
+   so the view branch leads early);
+   rgb = clip(diffuse + tint * specular + (1 - acc) * background).
    reflections=False: the view-dependent MLP on the view direction d only and
    no cone casting (the "no reflections" baseline); cast_reflections=False (a
    diffuse scene): the view MLP on d', no secondary rays.
@@ -157,6 +161,19 @@ class NerfCastConfig:
   normal_pred_weight: float = 1e-3
   normal_density_weight: float = 1e-4
   orientation_weight: float = 0.1
+  # Predicted / shading normals start from the visual hull (rays['hull_normals'], the smoothed
+  # hull of the masks where the ray enters it): n = normalize(n_hull + normal_residual_scale *
+  # head output), the head's output a residual that the tie, the orientation loss and d' shape.
+  # Learned from scratch in a few hundred steps, the normals collapsed to one direction (the
+  # colour loss through d' pulls them there while they are noise) and cone casting lost to
+  # no_reflections; from the hull (10 degrees median error on mirror_demo) it leads by 3-4 dB
+  # on shiny_demo (docs/nerfcast.md). Scenes without a hull skip it (nerfcast.train).
+  hull_normal_prior: bool = False
+  normal_residual_scale: float = 0.1
+  # The view MLP also reads enc(d), the viewing direction, beside enc(d'): the reflected
+  # direction alone loses d except through n.d, and the small MLP cannot recover it from b
+  # (mirror_demo, hull normals: 25.6 dB with d, 24.3 dB without, at 650 steps).
+  view_mlp_view_direction: bool = False
   orientation_target: str = 'normals_pred'
   mask_weight: float = 0.1
 
@@ -231,7 +248,8 @@ class NerfCastModel(nnx.Module):
     self.tint_head = field_lib.Dense(b, 3, rngs=rngs)
     self.roughness_head = field_lib.Dense(b, 1, rngs=rngs, bias_init=c.roughness_bias)
     enc = _dir_enc_dim(c.dir_enc_degree)
-    self.view_mlp = field_lib.MLP(b + enc + 2 + app, c.color_width, c.color_depth, 3, rngs=rngs)
+    both = enc if (c.view_mlp_view_direction and c.reflections) else 0
+    self.view_mlp = field_lib.MLP(b + enc + both + 2 + app, c.color_width, c.color_depth, 3, rngs=rngs)
     if c.casts_cones:
       self.blend_head = field_lib.Dense(b, 1, rngs=rngs, bias_init=c.blend_bias)
       self.reflection_mlp = field_lib.MLP(b + 1 + enc + 1 + app, c.color_width, c.color_depth, 3,
@@ -372,10 +390,15 @@ class NerfCastModel(nnx.Module):
     if self.use_shading:
       v = self._codes(self.shading_codes, ids).astype(cd)
       v = jnp.broadcast_to(v[:, None, :], (b.shape[0], n_samples, v.shape[-1]))
-      normals_pred = nmath.safe_normalize(
-          self.shading_mlp(jnp.concatenate([b_normals, v], -1), cd).astype(jnp.float32))
+      raw_n = self.shading_mlp(jnp.concatenate([b_normals, v], -1), cd).astype(jnp.float32)
     else:
-      normals_pred = nmath.safe_normalize(self.normal_head(b_normals, cd).astype(jnp.float32))
+      raw_n = self.normal_head(b_normals, cd).astype(jnp.float32)
+    if c.hull_normal_prior:
+      if 'hull_normals' not in rays:
+        raise ValueError("NerfCastConfig.hull_normal_prior needs rays['hull_normals'] "
+                         "(nerfcast.data.SceneData.set_hull_normals(True))")
+      raw_n = rays['hull_normals'].astype(jnp.float32)[:, None, :] + c.normal_residual_scale * raw_n
+    normals_pred = nmath.safe_normalize(raw_n)
     diffuse = jax.nn.sigmoid(self.diffuse_head(with_app(b, True), cd).astype(jnp.float32))
     tint = jax.nn.sigmoid(self.tint_head(b, cd).astype(jnp.float32))
     roughness = jax.nn.softplus(self.roughness_head(b, cd).astype(jnp.float32))
@@ -393,6 +416,8 @@ class NerfCastModel(nnx.Module):
     n_dot_d = nmath.dot(r_npred, dirs)
     enc = nmath.pos_enc(view_dir, 0, c.dir_enc_degree)
     view_in = jnp.concatenate([r_b, enc, n_dot_d, r_rough], -1)
+    if c.view_mlp_view_direction and c.reflections:
+      view_in = jnp.concatenate([view_in, nmath.pos_enc(dirs, 0, c.dir_enc_degree)], -1)
     c_view = jax.nn.sigmoid(self.view_mlp(with_app(view_in, False), cd).astype(jnp.float32))
     out = {}
     if c.casts_cones:

@@ -185,6 +185,18 @@ class Trainer:
     bounded = getattr(self.model_config, "bounded_box", self.data.bounded)
     if bounded != self.data.bounded:  # near/far follow the model's choice
       self.data.set_bounded(bounded)
+    if getattr(self.model_config, "hull_normal_prior", False):
+      if not self.model_config.reflections:  # no d': the prior would shape nothing the colour reads
+        self.model_config = dataclasses.replace(self.model_config, hull_normal_prior=False)
+        log.info("reflections off: no hull normal prior")
+      elif self.data.hull is None:
+        why = ("no visual hull (no masks, or DataConfig.hull_resolution = 0): predicted normals "
+               "without the hull prior")
+        self.model_config = dataclasses.replace(self.model_config, hull_normal_prior=False)
+        log.warning("skip: %s", why)
+        self.skips = [*self.skips, why]
+      else:
+        self.data.set_hull_normals(True)
     if self.data.hull_skip:
       self.skips = [*self.skips, self.data.hull_skip]
     self.mesh = sharding.make_mesh(self.config.num_devices)

@@ -17,6 +17,16 @@ def test_every_procedural_shape_is_valid_and_normalised(shape):
   for p in a.parts:
     if p.sphere is None:
       assert p.faces.max() < len(p.vertices) and len(p.faces) > 10
+      # Wound outwards: the signed volume (divergence theorem, sum of v0 . (v1 x v2) / 6) is positive.
+      v = p.vertices[p.faces]
+      assert np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() / 6 > 0
+
+
+@pytest.mark.parametrize("name", sorted(assets.BUILTIN_ASSETS))
+def test_builtin_assets_are_wound_outwards(name):
+  for p in assets.builtin_asset(name).parts:
+    v = p.vertices[p.faces]
+    assert np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() / 6 > 0, p.material
 
 
 def test_library_is_seeded_and_varied():

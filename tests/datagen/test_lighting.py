@@ -112,6 +112,8 @@ def test_mirror_demo_shows_its_map_reflected_about_the_rendered_normals(renderer
     _, d = _pixel_rays(frame.camera_to_world, frame.intrinsics)
     hit = np.linalg.norm(n, axis=-1) > 0.5
     cos = -np.sum(d * n, -1)
+    # The normals face the camera (the AOV is the outward normal: the torus was once wound inside out).
+    assert np.mean(cos[hit] > 0) > 0.97, np.mean(cos[hit] > 0)
     sel = hit & (cos > 0.5)
     rel = lambda ref: np.median(np.abs(rgb[sel] - ref[sel]).mean(-1) / (ref[sel].mean(-1) + 1e-3))
     err, wrong = rel(envmaps.lookup(env, _reflect(d, n))), rel(envmaps.lookup(env, d))

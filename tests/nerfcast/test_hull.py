@@ -111,3 +111,30 @@ def test_every_object_pixel_of_a_new_view_meets_the_hull(sphere_hull):
   hit = (far > near)[:, 0]
   assert hit[masks.reshape(-1) > 0.5].all()
   assert hit.mean() < 0.8 * 1.0 and hit.mean() > (masks > 0.5).mean()
+
+
+def test_hull_normals_are_the_spheres_outward_normals_where_rays_enter():
+  """A voxelized sphere (centres within radius 0.6, 48^3): each ray's hull normal against the
+  analytic normal where the ray meets the sphere; rays that miss it get a zero normal."""
+  res, radius = 48, 0.6
+  occ = np.linalg.norm(_centres(res), axis=-1) <= radius
+  rng = np.random.default_rng(3)
+  o = rng.normal(size=(400, 3))
+  o = 3.0 * o / np.linalg.norm(o, axis=-1, keepdims=True)
+  d = -o / 3.0 + rng.normal(size=(400, 3)) * 0.25
+  d /= np.linalg.norm(d, axis=-1, keepdims=True)
+  near, far = hull.hull_intervals(hull.grow(occ), *BOX, o, d, np.full((400, 1), 0.5), np.full((400, 1), 6.0))
+  normals = hull.hull_normals(occ, *BOX, o, d, near, far)
+  b = np.sum(o * d, -1)
+  disc = b * b - (np.sum(o * o, -1) - radius**2)
+  t = -b - np.sqrt(np.maximum(disc, 0.0))
+  truth = (o + t[:, None] * d) / radius
+  facing = -np.sum(truth * d, -1)  # cosine of incidence
+  inside = (disc > 0) & (facing > 0.3)  # away from the silhouette, where voxels decide
+  ang = np.degrees(np.arccos(np.clip(np.sum(normals * truth, -1), -1, 1)))[inside]
+  assert inside.sum() > 100
+  assert np.median(ang) < 3.0 and np.percentile(ang, 95) < 8.0, (np.median(ang), np.percentile(ang, 95))
+  miss = (far <= near)[:, 0]
+  assert miss.any() and np.all(normals[miss] == 0)
+  unit = np.linalg.norm(normals, axis=-1)
+  assert np.allclose(unit[~miss & (disc > 0)], 1.0, atol=1e-5)

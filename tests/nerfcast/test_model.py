@@ -1,4 +1,5 @@
 """Tiny NeRF-Casting model: forward + gradients, embeddings, baselines, a short fit."""
+import dataclasses
 import logging
 
 import jax
@@ -137,3 +138,41 @@ def test_config_validation():
     model_lib.NerfCastConfig(appearance='nerfw')
   with pytest.raises(ValueError, match='reference_image'):
     model_lib.NerfCastModel(tiny.config(), 2, 5, rngs=nnx.Rngs(0))
+
+
+def _hull_rays(num_rays=tiny.NUM_RAYS, zero_every=4):
+  """orbit_rays plus hull normals: random unit vectors, zero on every `zero_every`-th ray
+  (a ray that misses the hull)."""
+  rays = tiny.orbit_rays(num_rays)
+  n = np.random.default_rng(7).normal(size=(num_rays, 3))
+  n /= np.linalg.norm(n, axis=-1, keepdims=True)
+  n[::zero_every] = 0.
+  return {**rays, 'hull_normals': jnp.asarray(n, jnp.float32)}, n
+
+
+def test_hull_normal_prior_reflects_about_the_hull_normal_and_trains_finite():
+  """With no residual (normal_residual_scale=0) the predicted normals are the hull normals, and
+  the view and cone branches reflect about them (numpy reflection); rays without a hull normal
+  (zero) render a zero predicted normal, d' = d. With the residual, loss and gradients are finite."""
+  rays, n = _hull_rays()
+  d = np.asarray(rays['directions'], np.float64)
+  cfg = tiny.config(**tiny.BOX, hull_normal_prior=True, normal_residual_scale=0.,
+                    view_mlp_view_direction=True)
+  _, state, fwd = tiny.eval_forward(cfg)
+  out = fwd(state, rays)
+  has = np.linalg.norm(n, axis=-1) > 0
+  # The rendered normal of a ray whose samples all carry n is n where the ray has weight.
+  acc = np.asarray(out['acc'])
+  live = has & (acc > 1e-4)
+  assert live.sum() >= 4
+  np.testing.assert_allclose(np.asarray(out['normals_pred'])[live], n[live], atol=1e-5)
+  want = d - 2. * np.sum(d * n, -1, keepdims=True) * n
+  np.testing.assert_allclose(np.asarray(out['reflected_dirs'])[live], want[live], atol=1e-5)
+  np.testing.assert_allclose(np.asarray(out['normals_pred'])[~has], 0., atol=1e-7)
+  np.testing.assert_allclose(np.asarray(out['reflected_dirs'])[~has], d[~has], atol=1e-6)
+  _, state, step = tiny.train_step(dataclasses.replace(cfg, normal_residual_scale=0.1))
+  loss, _, out, grads = step(state, rays, tiny.target_batch(), jax.random.PRNGKey(0))
+  assert bool(jnp.isfinite(loss)) and tiny.all_finite(out) and tiny.all_finite(grads)
+  assert float(jnp.max(jnp.abs(nnx.to_pure_dict(grads)['shading_mlp']['out']['kernel']))) > 0
+  with pytest.raises(ValueError, match='hull_normals'):
+    fwd(state, tiny.orbit_rays())
