@@ -166,8 +166,9 @@ class NerfCastConfig:
   # head output), the head's output a residual that the tie, the orientation loss and d' shape.
   # Learned from scratch in a few hundred steps, the normals collapsed to one direction (the
   # colour loss through d' pulls them there while they are noise) and cone casting lost to
-  # no_reflections; from the hull (10 degrees median error on mirror_demo) it leads by 3-4 dB
-  # on shiny_demo (docs/nerfcast.md). Scenes without a hull skip it (nerfcast.train).
+  # no_reflections; from the hull (10 degrees median error on mirror_demo) full leads it on
+  # shiny_demo by 3.6 dB at 650 steps and 2.5-3.3 dB at equal time (docs/nerfcast.md, "Normals
+  # from the hull"). Scenes without a hull skip it (nerfcast.train).
   hull_normal_prior: bool = False
   normal_residual_scale: float = 0.1
   # The view MLP also reads enc(d), the viewing direction, beside enc(d'): the reflected

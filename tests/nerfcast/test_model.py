@@ -1,5 +1,4 @@
 """Tiny NeRF-Casting model: forward + gradients, embeddings, baselines, a short fit."""
-import dataclasses
 import logging
 
 import jax
@@ -151,28 +150,28 @@ def _hull_rays(num_rays=tiny.NUM_RAYS, zero_every=4):
 
 
 def test_hull_normal_prior_reflects_about_the_hull_normal_and_trains_finite():
-  """With no residual (normal_residual_scale=0) the predicted normals are the hull normals, and
-  the view and cone branches reflect about them (numpy reflection); rays without a hull normal
-  (zero) render a zero predicted normal, d' = d. With the residual, loss and gradients are finite."""
+  """With no residual (normal_residual_scale=0) the predicted normals are the hull normals, the
+  view and cone branches reflect about them (numpy reflection), and the normal head gets no
+  gradient; rays without a hull normal (zero) render a zero predicted normal, d' = d. Loss and
+  gradients stay finite (one train step: a single compile)."""
   rays, n = _hull_rays()
   d = np.asarray(rays['directions'], np.float64)
   cfg = tiny.config(**tiny.BOX, hull_normal_prior=True, normal_residual_scale=0.,
                     view_mlp_view_direction=True)
-  _, state, fwd = tiny.eval_forward(cfg)
-  out = fwd(state, rays)
+  _, state, step = tiny.train_step(cfg)
+  loss, _, out, grads = step(state, rays, tiny.target_batch(), jax.random.PRNGKey(0))
+  assert bool(jnp.isfinite(loss)) and tiny.all_finite(out) and tiny.all_finite(grads)
   has = np.linalg.norm(n, axis=-1) > 0
   # The rendered normal of a ray whose samples all carry n is n where the ray has weight.
-  acc = np.asarray(out['acc'])
-  live = has & (acc > 1e-4)
+  live = has & (np.asarray(out['acc']) > 1e-4)
   assert live.sum() >= 4
   np.testing.assert_allclose(np.asarray(out['normals_pred'])[live], n[live], atol=1e-5)
   want = d - 2. * np.sum(d * n, -1, keepdims=True) * n
   np.testing.assert_allclose(np.asarray(out['reflected_dirs'])[live], want[live], atol=1e-5)
   np.testing.assert_allclose(np.asarray(out['normals_pred'])[~has], 0., atol=1e-7)
   np.testing.assert_allclose(np.asarray(out['reflected_dirs'])[~has], d[~has], atol=1e-6)
-  _, state, step = tiny.train_step(dataclasses.replace(cfg, normal_residual_scale=0.1))
-  loss, _, out, grads = step(state, rays, tiny.target_batch(), jax.random.PRNGKey(0))
-  assert bool(jnp.isfinite(loss)) and tiny.all_finite(out) and tiny.all_finite(grads)
-  assert float(jnp.max(jnp.abs(nnx.to_pure_dict(grads)['shading_mlp']['out']['kernel']))) > 0
+  g = nnx.to_pure_dict(grads)
+  assert float(jnp.max(jnp.abs(g['shading_mlp']['out']['kernel']))) == 0.
+  assert float(jnp.max(jnp.abs(g['view_mlp']['out']['kernel']))) > 0.
   with pytest.raises(ValueError, match='hull_normals'):
-    fwd(state, tiny.orbit_rays())
+    step(state, tiny.orbit_rays(), tiny.target_batch(), jax.random.PRNGKey(0))
