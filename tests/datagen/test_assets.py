@@ -7,6 +7,13 @@ from datagen import materials as mat
 from eval import cameras as eval_cameras
 
 
+def _signed_volume(part):
+  """Volume of a closed triangle mesh by the divergence theorem: sum of v0 . (v1 x v2) / 6 over
+  its faces; negative when the faces are wound inside out (their normals point inwards)."""
+  v = part.vertices[part.faces]
+  return float(np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() / 6)
+
+
 @pytest.mark.parametrize("shape", assets.SHAPES)
 def test_every_procedural_shape_is_valid_and_normalised(shape):
   a = assets.procedural_asset(4, shape)
@@ -17,16 +24,13 @@ def test_every_procedural_shape_is_valid_and_normalised(shape):
   for p in a.parts:
     if p.sphere is None:
       assert p.faces.max() < len(p.vertices) and len(p.faces) > 10
-      # Wound outwards: the signed volume (divergence theorem, sum of v0 . (v1 x v2) / 6) is positive.
-      v = p.vertices[p.faces]
-      assert np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() / 6 > 0
+      assert _signed_volume(p) > 0  # wound outwards
 
 
 @pytest.mark.parametrize("name", sorted(assets.BUILTIN_ASSETS))
 def test_builtin_assets_are_wound_outwards(name):
   for p in assets.builtin_asset(name).parts:
-    v = p.vertices[p.faces]
-    assert np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() / 6 > 0, p.material
+    assert _signed_volume(p) > 0, p.material
 
 
 def test_library_is_seeded_and_varied():
