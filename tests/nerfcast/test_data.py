@@ -257,3 +257,31 @@ def test_diffuse_measurement():
   mask = np.zeros((2, 8, 8), np.float32)
   mask[:, 4:, 4:] = 1  # the highlights are outside the mask: the object is diffuse
   assert skips.peak_ratio(shiny, mask) < 3.0
+
+
+def test_hull_normal_prior_needs_a_hull_and_reflections(toy, caplog):
+  """With a hull the rays carry unit outward hull normals (facing the camera: n . d < 0) where
+  they meet it; without a hull (hull_resolution = 0) the prior is skipped and listed; a run
+  without reflections leaves it out unlisted. Trainer construction only (no step compiled)."""
+  from nerfcast import train as train_lib
+  cfg = NerfCastConfig(hull_normal_prior=True, num_samples=(8, 8), grid_levels=2,
+                       grid_max_resolution=16, density_width=8, color_width=8, shading_mlp_width=8)
+  trainer = train_lib.Trainer(toy, model_config=cfg, train_config=train_lib.TrainConfig(num_devices=1))
+  assert trainer.model_config.hull_normal_prior
+  rays = trainer.data.train.rays
+  n, d = rays["hull_normals"], rays["directions"]
+  hit = (rays["far"] > rays["near"])[..., 0]
+  # A ray that only grazes the grown hull may never reach the blurred hull's 1/2 level: zero too.
+  has = np.linalg.norm(n, axis=-1) > 0
+  assert np.all(n[~hit] == 0) and not np.any(has & ~hit) and np.mean(has[hit]) > 0.9
+  assert np.allclose(np.linalg.norm(n[has], axis=-1), 1.0, atol=1e-5)
+  assert np.mean(np.sum(n[has] * d[has], -1) < 0) > 0.99
+  with caplog.at_level("WARNING", logger="nerfcast.train"):
+    trainer = train_lib.Trainer(toy, model_config=cfg, train_config=train_lib.TrainConfig(num_devices=1),
+                                data_config=data_lib.DataConfig(hull_resolution=0))
+  assert not trainer.model_config.hull_normal_prior and "hull_normals" not in trainer.data.train.rays
+  assert any("without the hull prior" in s for s in trainer.skips) and "without the hull prior" in caplog.text
+  trainer = train_lib.Trainer(toy, model_config=dataclasses.replace(cfg, reflections=False, cast_reflections=False),
+                              train_config=train_lib.TrainConfig(num_devices=1))
+  assert not trainer.model_config.hull_normal_prior and "hull_normals" not in trainer.data.train.rays
+  assert not any("hull prior" in s for s in trainer.skips)
