@@ -221,21 +221,31 @@ class SceneData:
                                         rays["directions"].reshape(-1, 3), rays["near"].reshape(-1, 1),
                                         rays["far"].reshape(-1, 1))
     out = {**rays, "near": near.reshape(lead + (1,)), "far": far.reshape(lead + (1,))}
-    if self.with_hull_normals:
-      hit = far[:, 0] > near[:, 0]
-      normals = np.zeros((len(hit), 3), np.float32)
-      normals[hit] = hull_lib.hull_normals(self.hull, *self.box(), rays["origins"].reshape(-1, 3)[hit],
-                                           rays["directions"].reshape(-1, 3)[hit], near[hit], far[hit])
-      out["hull_normals"] = normals.reshape(lead + (3,))
-    return out
+    return self._add_hull_normals(out) if self.with_hull_normals else out
+
+  def _add_hull_normals(self, rays: dict) -> dict:
+    """Rays [..., ] already narrowed to the hull, plus their `hull_normals` [..., 3]."""
+    lead = rays["near"].shape[:-1]
+    near, far = rays["near"].reshape(-1, 1), rays["far"].reshape(-1, 1)
+    hit = far[:, 0] > near[:, 0]
+    normals = np.zeros((len(hit), 3), np.float32)
+    normals[hit] = hull_lib.hull_normals(self.hull, *self.box(), rays["origins"].reshape(-1, 3)[hit],
+                                         rays["directions"].reshape(-1, 3)[hit], near[hit], far[hit])
+    return {**rays, "hull_normals": normals.reshape(lead + (3,))}
 
   def set_hull_normals(self, enabled: bool) -> None:
-    """Whether rays carry `hull_normals` (recomputes the rays when that changes)."""
+    """Whether rays carry `hull_normals`: the train and test rays gain or lose them in place
+    (their hull intervals are kept, not marched again); later ones (turntable_rays) follow."""
+    enabled = bool(enabled)
     if enabled and self.hull is None:
       raise ValueError("SceneData.set_hull_normals: this scene has no visual hull (no masks, or hull_resolution = 0)")
-    if bool(enabled) != self.with_hull_normals:
-      self.with_hull_normals = bool(enabled)
-      self.set_bounded(self.bounded)
+    if enabled == self.with_hull_normals:
+      return
+    self.with_hull_normals = enabled
+    for split in (self.train, self.test):
+      if split is not None:
+        rays = {k: v for k, v in split.rays.items() if k != "hull_normals"}
+        split.rays = self._add_hull_normals(rays) if enabled else rays
 
   def turntable_rays(self, num_frames: int, height: int | None = None, width: int | None = None) -> dict:
     """Rays [F, H, W, ...] of cameras orbiting the bounds centre about world up.

@@ -221,7 +221,9 @@ def hull_normals(occupancy, box_min, box_max, origins, directions, near, far, si
   blur = _blur(np.asarray(occupancy, np.float64), sigma)
   grad = np.stack(np.gradient(blur, *cell), -1)  # [R, R, R, 3]
   step = 0.25 * float(np.min(cell))
-  num = int(np.ceil(6 * (sigma + 1) / 0.25))  # the crossing is within ~sigma + 1 voxels of near
+  # The crossing lies within about sigma + 1 voxels of near along the surface normal; an oblique
+  # ray runs further before it, so the march goes 6 (sigma + 1) voxels.
+  num = int(np.ceil(6 * (sigma + 1) / 0.25))
   near = np.asarray(near, np.float64).reshape(-1)
   far = np.asarray(far, np.float64).reshape(-1)
   out = np.zeros((len(near), 3), np.float32)

@@ -200,6 +200,11 @@ class NerfCastConfig:
   def casts_cones(self):
     return self.reflections and self.cast_reflections
 
+  @property
+  def view_mlp_reads_d(self):
+    """Whether the view MLP reads enc(d) beside enc(d') (without reflections it reads d alone)."""
+    return self.reflections and self.view_mlp_view_direction
+
 
 def _dir_enc_dim(deg):
   return 3 + 6 * deg
@@ -249,8 +254,8 @@ class NerfCastModel(nnx.Module):
     self.tint_head = field_lib.Dense(b, 3, rngs=rngs)
     self.roughness_head = field_lib.Dense(b, 1, rngs=rngs, bias_init=c.roughness_bias)
     enc = _dir_enc_dim(c.dir_enc_degree)
-    both = enc if (c.view_mlp_view_direction and c.reflections) else 0
-    self.view_mlp = field_lib.MLP(b + enc + both + 2 + app, c.color_width, c.color_depth, 3, rngs=rngs)
+    view_dirs = 2 * enc if c.view_mlp_reads_d else enc
+    self.view_mlp = field_lib.MLP(b + view_dirs + 2 + app, c.color_width, c.color_depth, 3, rngs=rngs)
     if c.casts_cones:
       self.blend_head = field_lib.Dense(b, 1, rngs=rngs, bias_init=c.blend_bias)
       self.reflection_mlp = field_lib.MLP(b + 1 + enc + 1 + app, c.color_width, c.color_depth, 3,
@@ -417,7 +422,7 @@ class NerfCastModel(nnx.Module):
     n_dot_d = nmath.dot(r_npred, dirs)
     enc = nmath.pos_enc(view_dir, 0, c.dir_enc_degree)
     view_in = jnp.concatenate([r_b, enc, n_dot_d, r_rough], -1)
-    if c.view_mlp_view_direction and c.reflections:
+    if c.view_mlp_reads_d:
       view_in = jnp.concatenate([view_in, nmath.pos_enc(dirs, 0, c.dir_enc_degree)], -1)
     c_view = jax.nn.sigmoid(self.view_mlp(with_app(view_in, False), cd).astype(jnp.float32))
     out = {}
