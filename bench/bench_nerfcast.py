@@ -13,7 +13,9 @@ is the built-in `shiny_demo` (glossy blob and gold torus), fitted on its
 `relit_gt` images (every view under the reference lighting); "mirror" is the
 built-in `mirror_demo` (the same shapes as perfect mirrors under one sun and sky,
 fitted on its own images: sharp reflections of the sky, the horizon and of each
-other, which shiny_demo's soft studio light does not give); "standard" is
+other, which shiny_demo's soft studio light does not give); "goldknot" is the
+built-in `gold_knot` (a rough gold knot under one studio map, its loops seen in
+each other, fitted on its own images); "standard" is
 eval's analytic toy sphere. `--views` training views each (issue 11: 16-64).
 Part 1 (throughput, 1 device, the cpu_small model): train and render rays/s per
 variant, the ratio to no_reflections measured in the same process, and render
@@ -72,8 +74,8 @@ def _parse_variant(variant: str, extra_bindings=()):
                       ["TrainConfig.num_devices = 1", *extra_bindings])
 
 
-BUILTIN_OF = {"diffuse": "diffuse_demo", "shiny": "shiny_demo", "mirror": "mirror_demo"}
-IMAGE_SET_OF = {"diffuse": None, "shiny": "relit_gt", "mirror": None, "standard": None}
+BUILTIN_OF = {"diffuse": "diffuse_demo", "shiny": "shiny_demo", "mirror": "mirror_demo", "goldknot": "gold_knot"}
+IMAGE_SET_OF = {"diffuse": None, "shiny": "relit_gt", "mirror": None, "goldknot": None, "standard": None}
 # Issue 11's targets: test PSNR within 3 minutes of training on 2 cores.
 TARGET_PSNR = {"diffuse": 30.0, "shiny": 28.0}
 # camp_zipnerf scaled to cpu_small's sizes, same scoring, measured side by side with nerfcast on

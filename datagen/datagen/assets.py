@@ -408,7 +408,14 @@ def _demo_asset(name: str, blob_material: mat.Material, torus_material: mat.Mate
   return normalise(Asset(name, parts, source=f"builtin:{name}"))
 
 
-BUILTIN_ASSETS = {"shiny_demo": shiny_demo_asset, "diffuse_demo": diffuse_demo_asset}
+def gold_knot_asset() -> Asset:
+  """A rough gold torus knot (fixed, no seed): one glossy metal whose loops reflect each other."""
+  v, f, _ = _shape_mesh("knot", np.random.default_rng(1))
+  return normalise(Asset("gold_knot", [Part(mat.Material("conductor", (1, 1, 1), roughness=0.25, conductor="Au"),
+                                            vertices=v, faces=f)], source="builtin:gold_knot"))
+
+
+BUILTIN_ASSETS = {"shiny_demo": shiny_demo_asset, "diffuse_demo": diffuse_demo_asset, "gold_knot": gold_knot_asset}
 
 
 def builtin_asset(name: str) -> Asset:

@@ -8,7 +8,7 @@ import dataclasses
 
 from datagen.config import SceneConfig
 
-BUILTINS = ("shiny_demo", "diffuse_demo", "mirror_sphere", "mirror_demo")
+BUILTINS = ("shiny_demo", "diffuse_demo", "mirror_sphere", "mirror_demo", "gold_knot")
 
 
 def builtin_config(name: str, size: int = 64, **overrides) -> SceneConfig:
@@ -30,6 +30,11 @@ def builtin_config(name: str, size: int = 64, **overrides) -> SceneConfig:
     cfg = SceneConfig(name="mirror_demo", asset="builtin:shiny_demo", mirror=True, num_train=16, num_test=8,
                       resolution=size, spp=256, lights=("sunsky",), single_light=True, augment=False,
                       extra_sets=())
+  elif name == "gold_knot":
+    # A rough gold knot under one studio map, 32 training views, every frame lit alike: a metal whose
+    # highlights are blurred by its roughness and whose loops reflect each other (nerfcast's bench).
+    cfg = SceneConfig(name="gold_knot", asset="builtin:gold_knot", num_train=32, num_test=8, resolution=size,
+                      spp=128, lights=("studio",), single_light=True, augment=False, extra_sets=())
   elif name == "mirror_sphere":
     cfg = SceneConfig(name="mirror_sphere", asset="mirror_sphere", num_train=16, num_test=8, resolution=size,
                       spp=16, lights=("studio",), single_light=True, augment=False, extra_sets=(), max_depth=4)

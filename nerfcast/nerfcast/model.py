@@ -42,7 +42,9 @@ Pipeline of one batch of rays (see docs/nerfcast_model.md for the figure):
 5. Colour: specular = beta * reflected + (1 - beta) * view-dependent MLP
    ([b, enc(d'), n.d, roughness], plus enc(d) with `view_mlp_view_direction`),
    beta a rendered learned blend (paper silent; starts at sigmoid(`blend_bias`)
-   so the view branch leads early);
+   so the view branch leads early). With `cone_features_in_view_mlp` there is
+   no reflection decoder and no blend: the cone's features and accumulation are
+   more inputs of the view MLP, specular = view MLP([..., f_ref, acc_ref]);
    rgb = clip(diffuse + tint * specular + (1 - acc) * background).
    reflections=False: the view-dependent MLP on the view direction d only and
    no cone casting (the "no reflections" baseline); cast_reflections=False (a
@@ -175,6 +177,12 @@ class NerfCastConfig:
   # direction alone loses d except through n.d, and the small MLP cannot recover it from b
   # (mirror_demo, hull normals: 25.6 dB with d, 24.3 dB without, at 650 steps).
   view_mlp_view_direction: bool = False
+  # The cone's features and accumulation as more inputs of the view MLP, specular = view MLP([b,
+  # enc(d'), n.d, roughness, (enc(d)), f_ref, acc_ref]), instead of a separate reflection decoder
+  # (which reads neither b nor d) blended with it. A ray whose cone finds nothing (most of an
+  # object's reflections leave it) then gets the view MLP's colour, not a blend with a weaker
+  # decoder's (docs/nerfcast.md, "One cone ray, read by the view MLP").
+  cone_features_in_view_mlp: bool = False
   orientation_target: str = 'normals_pred'
   mask_weight: float = 0.1
 
@@ -255,8 +263,9 @@ class NerfCastModel(nnx.Module):
     self.roughness_head = field_lib.Dense(b, 1, rngs=rngs, bias_init=c.roughness_bias)
     enc = _dir_enc_dim(c.dir_enc_degree)
     view_dirs = 2 * enc if c.view_mlp_reads_d else enc
-    self.view_mlp = field_lib.MLP(b + view_dirs + 2 + app, c.color_width, c.color_depth, 3, rngs=rngs)
-    if c.casts_cones:
+    cone_in = b + 1 if (c.casts_cones and c.cone_features_in_view_mlp) else 0
+    self.view_mlp = field_lib.MLP(b + view_dirs + 2 + cone_in + app, c.color_width, c.color_depth, 3, rngs=rngs)
+    if c.casts_cones and not c.cone_features_in_view_mlp:
       self.blend_head = field_lib.Dense(b, 1, rngs=rngs, bias_init=c.blend_bias)
       self.reflection_mlp = field_lib.MLP(b + 1 + enc + 1 + app, c.color_width, c.color_depth, 3,
                                           rngs=rngs)
@@ -424,7 +433,6 @@ class NerfCastModel(nnx.Module):
     view_in = jnp.concatenate([r_b, enc, n_dot_d, r_rough], -1)
     if c.view_mlp_reads_d:
       view_in = jnp.concatenate([view_in, nmath.pos_enc(dirs, 0, c.dir_enc_degree)], -1)
-    c_view = jax.nn.sigmoid(self.view_mlp(with_app(view_in, False), cd).astype(jnp.float32))
     out = {}
     if c.casts_cones:
       lobe = jnp.minimum(radii + r_rough, c.max_lobe_radius)
@@ -432,11 +440,16 @@ class NerfCastModel(nnx.Module):
       if not c.secondary_geometry_grad:
         x_bar = jax.lax.stop_gradient(x_bar)
       f_ref, acc_ref = self._cast_cones(x_bar, refl, lobe, radii * depth[:, None], noise, cd)
+      out.update(secondary_acc=acc_ref[:, 0])
+      if c.cone_features_in_view_mlp:
+        view_in = jnp.concatenate([view_in, f_ref.astype(view_in.dtype), acc_ref], -1)
+    c_view = jax.nn.sigmoid(self.view_mlp(with_app(view_in, False), cd).astype(jnp.float32))
+    if c.casts_cones and not c.cone_features_in_view_mlp:
       ref_in = jnp.concatenate([f_ref, acc_ref, enc, r_rough], -1)
       c_ref = jax.nn.sigmoid(self.reflection_mlp(with_app(ref_in, False), cd).astype(jnp.float32))
       beta = jax.nn.sigmoid(self.blend_head(r_b, cd).astype(jnp.float32))
       specular = beta * c_ref + (1. - beta) * c_view
-      out.update(reflected_rgb=c_ref, secondary_acc=acc_ref[:, 0], blend=beta[:, 0])
+      out.update(reflected_rgb=c_ref, blend=beta[:, 0])
     else:
       specular = c_view
     if 'background' in rays:

@@ -38,7 +38,8 @@ def test_every_config_pair_parses_and_builds(base, variant):
   for name, value in VARIANTS[variant].items():
     assert getattr(config, name) == value, (base, variant, name)
   model = _abstract_model(config)
-  assert hasattr(model, "reflection_mlp") == config.casts_cones
+  # A separate reflection decoder exists only where cones are cast and not read by the view MLP.
+  assert hasattr(model, "reflection_mlp") == (config.casts_cones and not config.cone_features_in_view_mlp)
 
 
 def test_paper_config_is_the_paper_model():

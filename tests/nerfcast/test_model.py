@@ -1,4 +1,5 @@
 """Tiny NeRF-Casting model: forward + gradients, embeddings, baselines, a short fit."""
+import dataclasses
 import logging
 
 import jax
@@ -175,3 +176,36 @@ def test_hull_normal_prior_reflects_about_the_hull_normal_and_trains_finite():
   assert float(jnp.max(jnp.abs(g['view_mlp']['out']['kernel']))) > 0.
   with pytest.raises(ValueError, match='hull_normals'):
     step(state, tiny.orbit_rays(), tiny.target_batch(), jax.random.PRNGKey(0))
+
+
+def test_cone_features_in_the_view_mlp_enter_through_their_own_rows_only():
+  """cone_features_in_view_mlp: no reflection decoder or blend; the cone features and accumulation
+  are the view MLP's last b + 1 inputs. With those rows zeroed the model renders what the model
+  without cone casting (cast_reflections=False, another code path) renders with the same weights;
+  with them it renders otherwise. One train step has finite loss and gradients, those rows included."""
+  cfg = tiny.config(**tiny.BOX, cone_features_in_view_mlp=True, view_mlp_view_direction=True)
+  _, state, fwd = tiny.eval_forward(cfg)
+  _, state_nocast, fwd_nocast = tiny.eval_forward(dataclasses.replace(cfg, cast_reflections=False))
+  state, state_nocast = jax.tree.map(lambda x: x, (state, state_nocast))  # the cached ones stay as made
+  params, params_nocast = nnx.to_pure_dict(state), nnx.to_pure_dict(state_nocast)
+  assert 'reflection_mlp' not in params and 'blend_head' not in params
+  kernel = np.asarray(params['view_mlp']['hidden'][0]['kernel'])
+  rows = kernel.shape[0] - np.asarray(params_nocast['view_mlp']['hidden'][0]['kernel']).shape[0]
+  assert rows == cfg.bottleneck_width + 1
+  rays = tiny.orbit_rays(seed=3)
+  out = fwd(state, rays)
+  assert float(jnp.max(out['secondary_acc'])) > 1e-3 and tiny.all_finite(out)
+  params_nocast = jax.tree.map(np.asarray, params)
+  params_nocast['view_mlp']['hidden'][0]['kernel'] = kernel[:-rows]
+  nnx.replace_by_pure_dict(state_nocast, params_nocast)
+  zeroed = jax.tree.map(np.asarray, params)
+  zeroed['view_mlp']['hidden'][0]['kernel'] = np.concatenate([kernel[:-rows], np.zeros_like(kernel[-rows:])])
+  nnx.replace_by_pure_dict(state, zeroed)
+  want = np.asarray(fwd_nocast(state_nocast, rays)['rgb'])
+  np.testing.assert_allclose(np.asarray(fwd(state, rays)['rgb']), want, rtol=1e-5, atol=1e-6)
+  assert np.max(np.abs(np.asarray(out['rgb']) - want)) > 1e-4
+  _, train_state, step = tiny.train_step(cfg)
+  loss, _, train_out, grads = step(train_state, rays, tiny.target_batch(), jax.random.PRNGKey(0))
+  assert bool(jnp.isfinite(loss)) and tiny.all_finite(train_out) and tiny.all_finite(grads)
+  g_rows = np.asarray(nnx.to_pure_dict(grads)['view_mlp']['hidden'][0]['kernel'])[-rows:]
+  assert np.max(np.abs(g_rows)) > 0

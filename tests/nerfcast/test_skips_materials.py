@@ -107,15 +107,15 @@ def test_display_images_with_saturated_highlights_are_unsure(scenes, tmp_path):
 
 
 def test_builtin_demo_scenes_diffuse_twin_skips_cones_shiny_keeps_them(tmp_path):
-  """The bench's built-in pair: `diffuse_demo` (matte paint) drops cone casting from its
-  provenance; `shiny_demo` (glossy plastic, gold) keeps it."""
+  """The bench's built-in scenes: `diffuse_demo` (matte paint) drops cone casting from its
+  provenance; `shiny_demo` (glossy plastic, gold) and `gold_knot` (rough gold, one light) keep it."""
   import datagen
   decided = {}
-  for name in ("diffuse_demo", "shiny_demo"):
+  for name in ("diffuse_demo", "shiny_demo", "gold_knot"):
     root = datagen.builtin_scene(name, tmp_path / name, size=16, num_train=2, num_test=1, spp=4).root
     config, fired = skips.apply_skips(NerfCastConfig(), data_lib.SceneData(root), skips.SkipConfig())
     decided[name] = config.cast_reflections
-  assert decided == {"diffuse_demo": False, "shiny_demo": True}
+  assert decided == {"diffuse_demo": False, "shiny_demo": True, "gold_knot": True}
 
 
 # One lighting for all views: the view-dependence measure applies. Overcast is the hard
