@@ -209,6 +209,16 @@ class NerfCastConfig:
     return self.reflections and self.cast_reflections
 
   @property
+  def view_mlp_reads_cones(self):
+    """Whether the cone's features and accumulation are inputs of the view MLP."""
+    return self.casts_cones and self.cone_features_in_view_mlp
+
+  @property
+  def reflection_decoder(self):
+    """Whether the cones have their own decoder, blended with the view MLP by beta."""
+    return self.casts_cones and not self.cone_features_in_view_mlp
+
+  @property
   def view_mlp_reads_d(self):
     """Whether the view MLP reads enc(d) beside enc(d') (without reflections it reads d alone)."""
     return self.reflections and self.view_mlp_view_direction
@@ -263,9 +273,9 @@ class NerfCastModel(nnx.Module):
     self.roughness_head = field_lib.Dense(b, 1, rngs=rngs, bias_init=c.roughness_bias)
     enc = _dir_enc_dim(c.dir_enc_degree)
     view_dirs = 2 * enc if c.view_mlp_reads_d else enc
-    cone_in = b + 1 if (c.casts_cones and c.cone_features_in_view_mlp) else 0
+    cone_in = b + 1 if c.view_mlp_reads_cones else 0
     self.view_mlp = field_lib.MLP(b + view_dirs + 2 + cone_in + app, c.color_width, c.color_depth, 3, rngs=rngs)
-    if c.casts_cones and not c.cone_features_in_view_mlp:
+    if c.reflection_decoder:
       self.blend_head = field_lib.Dense(b, 1, rngs=rngs, bias_init=c.blend_bias)
       self.reflection_mlp = field_lib.MLP(b + 1 + enc + 1 + app, c.color_width, c.color_depth, 3,
                                           rngs=rngs)
@@ -441,10 +451,10 @@ class NerfCastModel(nnx.Module):
         x_bar = jax.lax.stop_gradient(x_bar)
       f_ref, acc_ref = self._cast_cones(x_bar, refl, lobe, radii * depth[:, None], noise, cd)
       out.update(secondary_acc=acc_ref[:, 0])
-      if c.cone_features_in_view_mlp:
+      if c.view_mlp_reads_cones:
         view_in = jnp.concatenate([view_in, f_ref.astype(view_in.dtype), acc_ref], -1)
     c_view = jax.nn.sigmoid(self.view_mlp(with_app(view_in, False), cd).astype(jnp.float32))
-    if c.casts_cones and not c.cone_features_in_view_mlp:
+    if c.reflection_decoder:
       ref_in = jnp.concatenate([f_ref, acc_ref, enc, r_rough], -1)
       c_ref = jax.nn.sigmoid(self.reflection_mlp(with_app(ref_in, False), cd).astype(jnp.float32))
       beta = jax.nn.sigmoid(self.blend_head(r_b, cd).astype(jnp.float32))

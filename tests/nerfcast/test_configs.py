@@ -40,6 +40,7 @@ def test_every_config_pair_parses_and_builds(base, variant):
   model = _abstract_model(config)
   # A separate reflection decoder exists only where cones are cast and not read by the view MLP.
   assert hasattr(model, "reflection_mlp") == (config.casts_cones and not config.cone_features_in_view_mlp)
+  assert hasattr(model, "reflection_mlp") == config.reflection_decoder
 
 
 def test_paper_config_is_the_paper_model():
