@@ -23,7 +23,8 @@ cost per ray against the train step's. `--base paper` layers the variants on
 paper.gin instead (Zip-NeRF sizes: 2^21-row tables, 10 levels to 8192, 64/64/32
 samples, 6 multisamples) and prints the ratios to camp_zipnerf's figures at the
 same sizes, quoted from a measured run (camp is not installed here).
-Part 2 (error against run time): each variant trained on each scene; at each
+Part 2 (error against run time): each variant trained on each scene, each run in a
+fresh process (as a user's run: nothing traced or compiled by another run); at each
 budget of training seconds (compilation included, evaluation excluded) all test
 views are scored (PSNR, SSIM, LPIPS-alex); with `--step_marks` at step counts
 instead (PSNR per step, which a shared machine's load does not change). Prints the table beside the targets
@@ -63,6 +64,27 @@ MARKER = "bench_nerfcast.json"  # marks --out as this bench's folder (eval.atomi
 
 EXTRA_GIN_FILES: list[str] = []  # --quick adds the tiny test model
 BASE_CONFIG = ["cpu_small.gin"]  # --base paper: the Zip-NeRF-size model (gin_configs/nerfcast/paper.gin)
+
+
+def _child_init(base_config: str, extra_gin_files: list[str]) -> None:
+  import logging
+  logging.basicConfig(level=logging.WARNING)
+  BASE_CONFIG[0] = base_config
+  EXTRA_GIN_FILES[:] = extra_gin_files
+
+
+def in_fresh_process(fn, *args, **kwargs):
+  """fn(*args, **kwargs) in a new Python process, which pays its own tracing and compiling
+  as a user's `nerfcast.train` does. Within one process a later run reuses what an earlier
+  one traced (jnp's inner jitted functions and more): no_reflections' compile + first step
+  measured 7.5-7.6 s after full in the same process, 8.1-8.4 s in its own (2026-12-21,
+  gold_knot and shiny_demo), a head start for whichever variant ran second."""
+  import concurrent.futures
+  import multiprocessing
+  with concurrent.futures.ProcessPoolExecutor(
+      1, mp_context=multiprocessing.get_context("spawn"), initializer=_child_init,
+      initargs=(BASE_CONFIG[0], list(EXTRA_GIN_FILES))) as pool:
+    return pool.submit(fn, *args, **kwargs).result()
 
 
 
@@ -242,7 +264,8 @@ def psnr_vs_time(scenes: dict, variants, budgets, image_set, extra, unit: str = 
   for scene_name, scene in scenes.items():
     scene_set = image_set if image_set is not None else IMAGE_SET_OF.get(scene_name)
     for variant in variants:
-      rows += train_to_budgets(scene, scene_name, variant, budgets, scene_set, extra, unit=unit)[0]
+      rows += in_fresh_process(train_to_budgets, scene, scene_name, variant, budgets, scene_set, extra,
+                               unit=unit)[0]
   summarize(rows, budgets, unit)
   return rows
 
@@ -280,15 +303,15 @@ def skip_rules(scenes: dict, budgets, extra, seeds=(0,)) -> list[dict]:
     for rule, scene_name, off_fields, off_bindings, prefix in SKIP_RULES:
       scene_set = IMAGE_SET_OF.get(scene_name)
       if (scene_name, seed) not in on_runs:
-        on_runs[scene_name, seed] = train_to_budgets(scenes[scene_name], scene_name, "default", budgets, scene_set,
-                                                     seeded, label=f"default (rules on) s{seed}")
+        on_runs[scene_name, seed] = in_fresh_process(train_to_budgets, scenes[scene_name], scene_name, "default",
+                                                     budgets, scene_set, seeded, label=f"default (rules on) s{seed}")
       on, on_skips = on_runs[scene_name, seed]
       if not any(s.startswith(prefix) for s in on_skips):
         print(f"{rule}: does not fire on {scene_name}; no row")
         continue
-      off, off_skips = train_to_budgets(scenes[scene_name], scene_name, "default", budgets, scene_set,
-                                        [*seeded, *off_bindings], skip_config=skips_lib.SkipConfig(**off_fields),
-                                        label=f"off: {rule} s{seed}")
+      off, off_skips = in_fresh_process(train_to_budgets, scenes[scene_name], scene_name, "default", budgets,
+                                        scene_set, [*seeded, *off_bindings],
+                                        skip_config=skips_lib.SkipConfig(**off_fields), label=f"off: {rule} s{seed}")
       assert not any(s.startswith(prefix) for s in off_skips), (rule, off_skips)
       reach = seconds_to_reach(on, off[-1]["psnr"])
       per_seed.setdefault((rule, scene_name), []).append({

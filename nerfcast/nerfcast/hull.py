@@ -227,17 +227,24 @@ def hull_normals(occupancy, box_min, box_max, origins, directions, near, far, si
   near = np.asarray(near, np.float64).reshape(-1)
   far = np.asarray(far, np.float64).reshape(-1)
   out = np.zeros((len(near), 3), np.float32)
+  # The march goes in blocks of a voxel and a half; a ray leaves it at the block where it
+  # first crosses, and most cross in the first one or two (hull_intervals' near lies on the
+  # grown hull, a voxel out), so the whole march is paid by few rays. Same samples, same result.
+  block = 6
   for s in range(0, len(near), chunk):
-    sl = slice(s, s + chunk)
-    t = near[sl, None] + np.arange(num) * step  # [C, K]
-    pts = origins[sl, None, :].astype(np.float64) + t[..., None] * directions[sl, None, :]
-    idx = ((pts - lo) / cell - 0.5).reshape(-1, 3)
-    inside = (t < far[sl, None]) & (_trilinear(blur, idx).reshape(t.shape) > 0.5)
-    hit = inside.any(-1)
-    first = np.argmax(inside, -1)
-    p = pts[np.arange(len(t)), first]
-    g = _trilinear(grad, (p - lo) / cell - 0.5)
-    norm = np.linalg.norm(g, axis=-1, keepdims=True)
-    n = -g / np.maximum(norm, 1e-12)
-    out[sl] = np.where(hit[:, None] & (norm > 0), n, 0.0).astype(np.float32)
+    rows = np.arange(s, min(s + chunk, len(near)))
+    for k0 in range(0, num, block):
+      if not len(rows):
+        break
+      t = near[rows, None] + np.arange(k0, min(k0 + block, num)) * step  # [C, k]
+      pts = origins[rows, None, :].astype(np.float64) + t[..., None] * directions[rows, None, :]
+      idx = ((pts - lo) / cell - 0.5).reshape(-1, 3)
+      inside = (t < far[rows, None]) & (_trilinear(blur, idx).reshape(t.shape) > 0.5)
+      hit = inside.any(-1)
+      p = pts[np.arange(len(t)), np.argmax(inside, -1)][hit]
+      g = _trilinear(grad, (p - lo) / cell - 0.5)
+      norm = np.linalg.norm(g, axis=-1, keepdims=True)
+      out[rows[hit]] = np.where(norm > 0, -g / np.maximum(norm, 1e-12), 0.0).astype(np.float32)
+      # A ray whose interval ends inside this block never crosses later.
+      rows = rows[~hit & (t[:, -1] < far[rows])]
   return out

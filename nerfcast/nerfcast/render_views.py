@@ -17,6 +17,7 @@ from tqdm import tqdm
 
 from eval import imageio
 from eval import sharding
+from nerfcast import compile_options
 
 # Per-ray outputs kept when rendering (anything else the model returns is dropped on device).
 RENDER_KEYS = ("rgb", "acc", "depth", "normals", "normals_pred")
@@ -26,7 +27,8 @@ def make_render_chunk(graphdef, mesh, compute_dtype=jnp.float32):
   """Jitted (model_state, rays [C, ...]) -> outputs [C, ...], rays sharded over 'data'."""
 
   @functools.partial(jax.jit, in_shardings=(sharding.replicated(mesh), sharding.batch_sharding(mesh)),
-                     out_shardings=sharding.batch_sharding(mesh))
+                     out_shardings=sharding.batch_sharding(mesh),
+                     compiler_options=compile_options.COMPILER_OPTIONS)
   def render_chunk(model_state, rays):
     model = nnx.merge(graphdef, model_state)
     out = model(rays, rng=jax.random.key(0), train=False, compute_dtype=compute_dtype)

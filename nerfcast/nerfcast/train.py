@@ -51,6 +51,7 @@ from eval import gin_files
 from eval import sharding
 from eval.errors import InputError, run_cli
 from eval.stop import StopFlag
+from nerfcast import compile_options
 from nerfcast import data as data_lib
 from nerfcast import losses as losses_lib
 from nerfcast import model as model_lib
@@ -222,7 +223,7 @@ class Trainer:
     rep, batch_sh = sharding.replicated(self.mesh), sharding.batch_sharding(self.mesh)
 
     @functools.partial(jax.jit, in_shardings=(rep, batch_sh, rep), out_shardings=(rep, rep),
-                       donate_argnums=0)
+                       donate_argnums=0, compiler_options=compile_options.COMPILER_OPTIONS)
     def train_step(state, batch, rng):
       model = nnx.merge(model_gd, state["model"])
       optimizer = nnx.merge(opt_gd, state["opt"])

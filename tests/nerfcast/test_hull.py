@@ -113,17 +113,24 @@ def test_every_object_pixel_of_a_new_view_meets_the_hull(sphere_hull):
   assert hit.mean() < 0.8 * 1.0 and hit.mean() > (masks > 0.5).mean()
 
 
+def _sphere_and_rays(res, radius, n, seed, spread):
+  """A voxelized sphere (centres within radius, res^3) and n rays from 3 units out aimed near
+  its centre, narrowed to the grown hull: (occupancy, origins, directions, near, far)."""
+  occ = np.linalg.norm(_centres(res), axis=-1) <= radius
+  rng = np.random.default_rng(seed)
+  o = rng.normal(size=(n, 3))
+  o = 3.0 * o / np.linalg.norm(o, axis=-1, keepdims=True)
+  d = -o / 3.0 + rng.normal(size=(n, 3)) * spread
+  d /= np.linalg.norm(d, axis=-1, keepdims=True)
+  near, far = hull.hull_intervals(hull.grow(occ), *BOX, o, d, np.full((n, 1), 0.5), np.full((n, 1), 6.0))
+  return occ, o, d, near, far
+
+
 def test_hull_normals_are_the_spheres_outward_normals_where_rays_enter():
   """A voxelized sphere (centres within radius 0.6, 48^3): each ray's hull normal against the
   analytic normal where the ray meets the sphere; rays that miss it get a zero normal."""
-  res, radius = 48, 0.6
-  occ = np.linalg.norm(_centres(res), axis=-1) <= radius
-  rng = np.random.default_rng(3)
-  o = rng.normal(size=(400, 3))
-  o = 3.0 * o / np.linalg.norm(o, axis=-1, keepdims=True)
-  d = -o / 3.0 + rng.normal(size=(400, 3)) * 0.25
-  d /= np.linalg.norm(d, axis=-1, keepdims=True)
-  near, far = hull.hull_intervals(hull.grow(occ), *BOX, o, d, np.full((400, 1), 0.5), np.full((400, 1), 6.0))
+  radius = 0.6
+  occ, o, d, near, far = _sphere_and_rays(48, radius, 400, seed=3, spread=0.25)
   normals = hull.hull_normals(occ, *BOX, o, d, near, far)
   b = np.sum(o * d, -1)
   disc = b * b - (np.sum(o * o, -1) - radius**2)
@@ -138,3 +145,20 @@ def test_hull_normals_are_the_spheres_outward_normals_where_rays_enter():
   assert miss.any() and np.all(normals[miss] == 0)
   unit = np.linalg.norm(normals, axis=-1)
   assert np.allclose(unit[~miss & (disc > 0)], 1.0, atol=1e-5)
+
+
+def test_hull_normals_march_the_same_samples_from_further_out():
+  """A march started a whole number of steps (8 quarter voxels, over one block) before each ray's
+  hull interval samples the same points, later in its march: rays whose crossing now lies past
+  the first block get the same normals as rays that cross in it."""
+  res = 48
+  occ, o, d, near, far = _sphere_and_rays(res, 0.6, 300, seed=5, spread=0.2)
+  hit = (far > near)[:, 0]
+  assert hit.sum() > 100
+  near64 = near.astype(np.float64)
+  back = 8 * 0.25 * (2.0 / res)
+  ref = hull.hull_normals(occ, *BOX, o[hit], d[hit], near64[hit], far[hit])
+  out = hull.hull_normals(occ, *BOX, o[hit], d[hit], near64[hit] - back, far[hit])
+  crossed = np.linalg.norm(ref, axis=-1) > 0.99  # the others graze the grown hull and never cross
+  assert crossed.mean() > 0.8
+  np.testing.assert_allclose(out, ref, atol=1e-4)
