@@ -87,7 +87,6 @@ def in_fresh_process(fn, *args, **kwargs):
     return pool.submit(fn, *args, **kwargs).result()
 
 
-
 def _parse_variant(variant: str, extra_bindings=()):
   from nerfcast import train as train_lib
   variant_file = VARIANT_FILES[variant]
