@@ -1,4 +1,4 @@
-"""XLA compiler options of nerfcast's jitted train step and render chunk, in one place.
+"""XLA compiler options of nerfcast's jitted programs (train step, render chunk, init), in one place.
 
 Passed per program (`jax.jit(..., compiler_options=COMPILER_OPTIONS)`), not through
 XLA_FLAGS, so they reach nerfcast's programs and nothing else of the process: the relight
@@ -14,3 +14,18 @@ Measured on the 2-core box, cpu_small's train step at 64 px on the gold knot, co
 """
 
 COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+# The init program (train.init_model) runs once per process. LLVM's -O0 compiles it in a
+# third of the time and runs it slower, which pays up to a size (measured on 2 cores, init
+# of model + optimizer, compile and run, no persistent cache; /work/exp20/initcmp.py):
+#   cpu_small (828k parameters, 2.5M values written): 5.65 s -> 2.12 s at -O0;
+#   paper.gin (152M parameters, 455M values):         12.95 s -> 16.11 s at -O0.
+# Break-even lies near 240M values; below INIT_O0_MAX_VALUES the init compiles at -O0.
+INIT_O0_MAX_VALUES = 1 << 26
+
+
+def init_options(num_values: int) -> dict:
+  """Compiler options of a program that runs once and writes `num_values` values."""
+  if num_values <= INIT_O0_MAX_VALUES:
+    return {**COMPILER_OPTIONS, "xla_backend_optimization_level": 0}
+  return dict(COMPILER_OPTIONS)

@@ -96,40 +96,59 @@ def grow(occupancy) -> np.ndarray:
 
 
 def hull_intervals(grown, box_min, box_max, origins, directions, near, far,
-                   chunk: int = 16384) -> tuple[np.ndarray, np.ndarray]:
+                   chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
   """Per-ray [near, far] narrowed to the occupied voxels of the grown grid.
 
   grown [R, R, R] bool over the box: `grow(occupancy)`; origins, directions [P, 3];
   near, far [P, 1] -> near, far [P, 1] float32 (near = far for rays that meet no
-  occupied voxel). Marches at half a voxel.
+  occupied voxel). Samples each ray at near + (k + 1/2) * (half a voxel), k = 0, 1, ...
+  before far; only the samples within the box are looked at.
   """
   occ = np.asarray(grown, bool)
   res = np.asarray(occ.shape)
+  flat_occ = occ.ravel()
+  strides = np.asarray([res[1] * res[2], res[2], 1])
   lo, hi = np.asarray(box_min, np.float64), np.asarray(box_max, np.float64)
   cell = (hi - lo) / res
   step = 0.5 * float(np.min(cell))
   near = np.asarray(near, np.float64).reshape(-1)
   far = np.asarray(far, np.float64).reshape(-1)
+  o = np.asarray(origins, np.float64).reshape(-1, 3)
+  d = np.asarray(directions, np.float64).reshape(-1, 3)
   out_near, out_far = near.copy(), near.copy()
-  for s in range(0, len(near), chunk):
-    sl = slice(s, s + chunk)
-    n, f = near[sl], far[sl]
-    num = max(int(np.ceil(np.max(f - n, initial=0.0) / step)), 1)
-    t = n[:, None] + (np.arange(num) + 0.5) * step  # [C, K]
-    inside_interval = t < f[:, None]
-    pts = origins[sl, None, :].astype(np.float64) + t[..., None] * directions[sl, None, :]
-    idx = np.floor((pts - lo) / cell).astype(np.int64)
-    in_box = np.all((idx >= 0) & (idx < res), -1) & inside_interval
-    idx = np.clip(idx, 0, res - 1)
-    occupied = in_box & occ[idx[..., 0], idx[..., 1], idx[..., 2]]
+  # The samples k_first..k_last of a ray span its chord through the box grown by a step, one
+  # more each side (a sample on a face, rounded, is never lost); the others lie outside the
+  # grid. Marching just those is 5x faster on the gold knot's 64 views (5.4 -> 1.0 s), and
+  # gives the same intervals to the bit: the same samples (the same float t) decide.
+  with np.errstate(divide="ignore", invalid="ignore"):  # d = 0 on an axis: +-inf (nan if on the plane)
+    t_lo, t_hi = (lo - step - o) / d, (hi + step - o) / d
+    t_enter = np.nanmax(np.minimum(t_lo, t_hi), -1)
+    t_exit = np.nanmin(np.maximum(t_lo, t_hi), -1)
+  k_first = np.maximum(np.floor((np.maximum(t_enter, near) - near) / step - 0.5) - 1, 0)
+  k_last = np.ceil((np.minimum(t_exit, far) - near) / step - 0.5) + 1
+  count = np.where(np.isfinite(k_last) & (k_last >= k_first), k_last - k_first + 1, 0)
+  todo = np.nonzero(count > 0)[0]
+  todo = todo[np.argsort(count[todo], kind="stable")]  # chunks of rays with alike counts
+  for s in range(0, len(todo), chunk):
+    rays = todo[s:s + chunk]
+    n, f = near[rays], far[rays]
+    num = int(count[rays].max())
+    t = n[:, None] + (k_first[rays, None] + np.arange(num) + 0.5) * step  # [C, K]; k whole numbers
+    valid = t < f[:, None]
+    flat = np.zeros(t.shape, np.int64)
+    for axis in range(3):
+      i = np.floor((o[rays, None, axis] + t * d[rays, None, axis] - lo[axis]) / cell[axis]).astype(np.int64)
+      valid &= (i >= 0) & (i < res[axis])
+      flat += np.clip(i, 0, res[axis] - 1) * strides[axis]
+    occupied = valid & flat_occ[flat]
     any_hit = occupied.any(-1)
     first = np.argmax(occupied, -1)
     last = num - 1 - np.argmax(occupied[:, ::-1], -1)
-    rows = np.arange(len(n))
-    t_first = np.maximum(t[rows, first] - step, n)
-    t_last = np.minimum(t[rows, last] + step, f)
-    out_near[sl] = np.where(any_hit, t_first, n)
-    out_far[sl] = np.where(any_hit, np.maximum(t_last, t_first), n)
+    row = np.arange(len(rays))
+    t_first = np.maximum(t[row, first] - step, n)
+    t_last = np.minimum(t[row, last] + step, f)
+    out_near[rays] = np.where(any_hit, t_first, n)
+    out_far[rays] = np.where(any_hit, np.maximum(t_last, t_first), n)
   return out_near.astype(np.float32)[:, None], out_far.astype(np.float32)[:, None]
 
 

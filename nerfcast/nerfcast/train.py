@@ -32,6 +32,7 @@ import functools
 import io
 import json
 import logging
+import math
 import sys
 import time
 from pathlib import Path
@@ -158,14 +159,24 @@ def init_model(model_config, num_images: int, reference_index: int, train_config
 
   Built eagerly, every initializer and optimizer buffer is a program of its own (about 50
   small compiles: 5.5-5.8 s of a cold train or render process on 2 cores, against 3.8-4.4 s
-  for the one program, which the persistent compilation cache then keeps for the next)."""
-  @nnx.jit
+  for the one program, which the persistent compilation cache then keeps for the next).
+  The program runs once: compile_options.init_options picks its options by the values it
+  writes (fast to compile at CPU sizes, fast to run at paper sizes)."""
+  graphdefs = {}
+
   def build():
     model = model_lib.NerfCastModel(model_config, num_images, reference_index,
                                     rngs=nnx.Rngs(train_config.seed))
-    return model, nnx.Optimizer(model, make_optimizer(train_config), wrt=nnx.Param)
+    optimizer = nnx.Optimizer(model, make_optimizer(train_config), wrt=nnx.Param)
+    # The graphdefs are static: kept from the trace (jax.jit returns arrays only; a new
+    # `build` per call, so every call traces and fills them).
+    (graphdefs["model"], model_state), (graphdefs["opt"], opt_state) = nnx.split(model), nnx.split(optimizer)
+    return model_state, opt_state
 
-  return build()
+  lowered = jax.jit(build).lower()
+  num_values = sum(math.prod(leaf.shape) for leaf in jax.tree.leaves(lowered.out_info))
+  model_state, opt_state = lowered.compile(compiler_options=compile_options.init_options(num_values))()
+  return nnx.merge(graphdefs["model"], model_state), nnx.merge(graphdefs["opt"], opt_state)
 
 
 class Trainer:

@@ -102,6 +102,60 @@ def test_intervals_contain_every_occupied_stretch(sphere_hull):
   assert np.median(slack) < 2.5 * voxel and np.max(slack) < 8 * voxel
 
 
+def _every_sample_intervals(grown, origins, directions, near, far):
+  """hull_intervals' stated sampling, ray by ray over all its samples (none skipped): the
+  samples near + (k + 1/2) * step before far, step half a voxel; the first and last that
+  fall in an occupied voxel, widened by a step (never past near, far)."""
+  res = grown.shape[0]
+  cell = 2.0 / res
+  step = 0.5 * cell
+  out_near, out_far = near[:, 0].astype(np.float64), near[:, 0].astype(np.float64)
+  for r, (o, d, n, f) in enumerate(zip(origins, directions, near[:, 0], far[:, 0])):
+    t = n + (np.arange(int(np.ceil((f - n) / step))) + 0.5) * step
+    t = t[t < f]
+    idx = np.floor((o + t[:, None] * d + 1.0) / cell).astype(int)
+    ok = np.all((idx >= 0) & (idx < res), -1)
+    hit = np.zeros(len(t), bool)
+    hit[ok] = grown[idx[ok, 0], idx[ok, 1], idx[ok, 2]]
+    if hit.any():
+      out_near[r] = max(t[hit][0] - step, n)
+      out_far[r] = max(min(t[hit][-1] + step, f), out_near[r])
+  return out_near.astype(np.float32)[:, None], out_far.astype(np.float32)[:, None]
+
+
+def test_intervals_look_at_every_sample_that_can_be_in_the_box(sphere_hull):
+  """hull_intervals marches only the samples of each ray's chord through the box: it must give
+  what marching all of them gives, for rays along the axes (d = 0 on two axes), on a face's
+  plane, from inside the box, starting or ending inside the hull, outside the box, and random."""
+  occ, _ = sphere_hull
+  grown = hull.grow(occ)
+  rng = np.random.default_rng(4)
+  o = rng.normal(size=(200, 3))
+  o = 3.0 * o / np.linalg.norm(o, axis=-1, keepdims=True)
+  d = -o + rng.normal(size=(200, 3)) * 0.6
+  axes = np.eye(3)
+  o = np.concatenate([o, -2.5 * axes, [[0.1, 0.2, -2.0], [1.0, 0.3, -2.0], [1.5, 0.0, -2.0]],
+                      [[0.0, 0.0, 0.0], [0.3, -0.2, 0.1], [0.9, 0.9, 0.9]], 3.0 * axes])
+  d = np.concatenate([d, axes, np.tile([[0.0, 0.0, 1.0]], (3, 1)),
+                      [[0.3, 0.5, 0.8], [-1.0, 0.0, 0.0], [-1.0, -1.0, -1.0]], axes])
+  d /= np.linalg.norm(d, axis=-1, keepdims=True)
+  near = np.concatenate([np.full(200, 0.5), np.full(6, 0.5), np.zeros(3), np.full(3, 0.01)])[:, None]
+  far = np.concatenate([np.full(200, 6.0), np.full(6, 5.0), np.full(3, 3.0), np.full(3, 5.0)])[:, None]
+  near[201, 0], far[202, 0] = 2.4, 2.6  # starts inside the hull / ends inside it
+  # A full grid (the first and last samples in the box decide) and sparse random voxels too.
+  for grid in (np.ones_like(grown), rng.uniform(size=grown.shape) < 0.002, grown):
+    got = hull.hull_intervals(grid, *BOX, o, d, near, far, chunk=64)
+    want = _every_sample_intervals(grid, o, d, near, far)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
+  hit = got[1][:, 0] > got[0][:, 0]
+  assert 20 < hit.sum() < len(hit) - 5  # both kinds of ray are there
+  # The axis rays through the centre meet it (also from inside it, or ending inside it), as does
+  # the ray at (0.1, 0.2); the rays on the face's plane x = 1, outside the box, and away do not.
+  assert hit[200:204].all() and not hit[204:206].any() and hit[206:209].all() and not hit[209:].any()
+  assert got[0][201, 0] == np.float32(near[201, 0]) and got[1][202, 0] == np.float32(far[202, 0])
+
+
 def test_every_object_pixel_of_a_new_view_meets_the_hull(sphere_hull):
   occ, _ = sphere_hull
   masks, ks, c2ws = _views(6, seed=9)  # views the hull was not carved from

@@ -46,6 +46,29 @@ def _params(trainer):
   return jax.tree.map(np.asarray, nnx.to_pure_dict(trainer.state["model"]))
 
 
+def test_init_model_is_the_eager_init_at_either_compile_level(monkeypatch):
+  """init_model's one program (graphdefs kept from its trace, compiled at -O0 at this size or
+  at the default level above INIT_O0_MAX_VALUES) gives the model and optimizer that building
+  them op by op, unjitted, gives: the same structure, the same values to float rounding."""
+  from nerfcast import compile_options
+  from nerfcast import model as model_lib
+  config, train_config = _tiny_model_config(), train_lib.TrainConfig(seed=5)
+  eager = model_lib.NerfCastModel(config, 4, 1, rngs=nnx.Rngs(train_config.seed))
+  eager_opt = nnx.Optimizer(eager, train_lib.make_optimizer(train_config), wrt=nnx.Param)
+  want = jax.tree.map(np.asarray, (nnx.to_pure_dict(nnx.state(eager)), nnx.to_pure_dict(nnx.state(eager_opt))))
+  assert compile_options.init_options(1)["xla_backend_optimization_level"] == 0
+  for max_values in (compile_options.INIT_O0_MAX_VALUES, -1):
+    monkeypatch.setattr(compile_options, "INIT_O0_MAX_VALUES", max_values)
+    model, opt = train_lib.init_model(config, 4, 1, train_config)
+    assert isinstance(model, model_lib.NerfCastModel) and (model.num_images, model.reference_image) == (4, 1)
+    got = jax.tree.map(np.asarray, (nnx.to_pure_dict(nnx.state(model)), nnx.to_pure_dict(nnx.state(opt))))
+    assert jax.tree.structure(got) == jax.tree.structure(want)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+      assert a.shape == b.shape and a.dtype == b.dtype
+      np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+  assert "xla_backend_optimization_level" not in compile_options.init_options(2 ** 27)
+
+
 def test_one_device_and_eight_device_mesh_agree(toy):
   assert len(jax.devices()) >= 8, "conftest should give 8 CPU devices"
   results = {}

@@ -25,7 +25,6 @@ def tiny_run(tiny_dataset, tmp_path_factory):
   Returns a namespace: stage1_dir, stage1_state (numpy), dir, result (train.train's).
   """
   from relight import train
-  relight_tiny.share_compiled_programs()
   out = tmp_path_factory.mktemp("tiny_run") / "run"
   first = train.train(out, dataset=tiny_dataset, num_devices=1, stop_at_step=relight_tiny.STAGE1_END,
                       **relight_tiny.TINY_RUN)

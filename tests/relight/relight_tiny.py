@@ -4,8 +4,8 @@ TINY_UNET and TINY_VAE are relight.unet's and relight.vae's own modules at a few
 thousand parameters (16 px images -> 8 x 8 latents; attention dense, the simplest
 program to compile). TINY_RUN is a whole staged run on them: the VAE, the latent
 scale, and two denoiser stages. gin_bindings() hands the same run to the train CLI,
-so a subprocess compiles the programs an in-process run does, and
-share_compiled_programs() lets the runs of one pytest session reuse them.
+so a subprocess compiles the programs an in-process run does, and the run's persistent
+compilation cache (the root conftest.py) lets the runs of one pytest session reuse them.
 
 `python tests/relight/relight_tiny.py ARGS` is `python -m relight.train ARGS` with
 RELIGHT_TEST_BATCH_DELAY seconds of sleep before each batch (so a test can signal a
@@ -13,9 +13,7 @@ run mid-stage); the model is the one the bindings select, nothing is swapped in.
 """
 import csv
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import jax
@@ -49,23 +47,6 @@ SHARED_RUN_GROUP = "relight_tiny_run"
 # The model configs as the train CLI gets them: (gin name, fields, the config they build).
 CONFIG_BINDINGS = {"unet_config": ("UNetConfig", TINY_UNET_ARGS, TINY_UNET),
                    "vae_config": ("VAEConfig", TINY_VAE_ARGS, TINY_VAE)}
-
-
-def share_compiled_programs():
-  """A persistent compilation cache for this pytest run: its processes (xdist workers
-  share the run's id) and the runs they start (they inherit the environment), so every
-  run of the same tiny model on the same mesh compiles it once."""
-  if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
-    run_id = os.environ.get("PYTEST_XDIST_TESTRUNUID")
-    if run_id:
-      path = os.path.join(tempfile.gettempdir(), f"relight-train-jit-{run_id}")
-      os.makedirs(path, exist_ok=True)
-    else:
-      path = tempfile.mkdtemp(prefix="relight-train-jit-")
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = path
-  os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
-  jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 def gin_bindings(dataset, **overrides):

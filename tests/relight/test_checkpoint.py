@@ -17,7 +17,6 @@ import pytest
 
 import relight_tiny
 
-relight_tiny.share_compiled_programs()
 # One worker runs this module with test_train and test_multihost (conftest.tiny_run).
 pytestmark = pytest.mark.xdist_group(relight_tiny.SHARED_RUN_GROUP)
 RUNNER = str(Path(relight_tiny.__file__))  # the train CLI, batches optionally delayed

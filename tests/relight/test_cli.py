@@ -10,7 +10,6 @@ from eval.toy_scene import write_toy_scene
 from relight import cli
 from nerf_synthetic_folder import write_nerf_synthetic
 
-relight_tiny.share_compiled_programs()
 # The module exports the trainer tests' shared run (conftest.tiny_run): it carries their xdist
 # group, so the worker that made that run serves this module too and nothing is trained twice.
 pytestmark = pytest.mark.xdist_group(relight_tiny.SHARED_RUN_GROUP)

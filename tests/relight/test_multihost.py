@@ -12,7 +12,6 @@ import pytest
 import relight_tiny
 from launch import tpu
 
-relight_tiny.share_compiled_programs()
 # One worker runs this module with test_train and test_checkpoint (conftest.tiny_run).
 pytestmark = pytest.mark.xdist_group(relight_tiny.SHARED_RUN_GROUP)
 

@@ -15,7 +15,6 @@ from relight import losses
 from relight import schedule
 from relight import train
 
-relight_tiny.share_compiled_programs()
 # One worker runs this module with test_checkpoint and test_multihost (conftest.tiny_run).
 pytestmark = pytest.mark.xdist_group(relight_tiny.SHARED_RUN_GROUP)
 RUN = relight_tiny.TINY_RUN
