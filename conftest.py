@@ -43,12 +43,13 @@ def _share_compiled_programs():
   the cache a run compiles each program once. It starts empty (a clean clone compiles
   everything once) and is removed at the end of the run; a JAX_COMPILATION_CACHE_DIR set by
   the caller is used as is. Returns the folder made here, or None."""
+  # Every program, however quick to compile (a caller's own values stand).
+  os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+  os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
   if "JAX_COMPILATION_CACHE_DIR" in os.environ:
     return None
   path = tempfile.mkdtemp(prefix="pytest-jax-cache-")
   os.environ["JAX_COMPILATION_CACHE_DIR"] = path
-  os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
-  os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
   if "jax" in sys.modules:  # imported before this file (by a plugin): it read the environment already
     import jax
     jax.config.update("jax_compilation_cache_dir", path)

@@ -34,18 +34,6 @@ TINY = ["TrainConfig.max_steps = 4", "TrainConfig.batch_size = 64", "TrainConfig
 VARIANT = "no_reflections"  # the cheapest to compile: these tests are about the sweep, not the model
 
 
-@pytest.fixture(scope="module", autouse=True)
-def shared_compilation_cache(tmp_path_factory):
-  """Every sweep of this file compiles the same tiny steps: one JAX cache for all of them."""
-  old = os.environ.get("JAX_COMPILATION_CACHE_DIR")
-  os.environ["JAX_COMPILATION_CACHE_DIR"] = str(tmp_path_factory.mktemp("jax_cache"))
-  yield
-  if old is None:
-    os.environ.pop("JAX_COMPILATION_CACHE_DIR")
-  else:
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = old
-
-
 def toy(root: Path, seed: int) -> Path:
   write_toy_scene(root, num_train=4, num_test=2, size=16, seed=seed)
   return root

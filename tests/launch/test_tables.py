@@ -87,11 +87,9 @@ def test_tiny_table_1_end_to_end(tmp_path):
           "--out", str(out), "--backend", "local", "--relight_steps", "2", "--turntable_frames", "4",
           "--gin_configs", *GIN,
           "--gin_bindings", *TINY]
-  # The five jobs compile the same tiny programs: a persistent compilation cache (inherited by
-  # every job's process) compiles them once.
-  env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "jit"),
-             JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
-  proc = subprocess.run(argv, capture_output=True, text=True, timeout=3000, env=env)
+  # The five jobs compile the same tiny programs: the pytest run's persistent compilation cache
+  # (the root conftest.py; every job's process inherits it) compiles them once.
+  proc = subprocess.run(argv, capture_output=True, text=True, timeout=3000)
   assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
   table = (out / "tables" / "table.md").read_text()
   for row in tables.rows_of(1):
@@ -112,5 +110,5 @@ def test_tiny_table_1_end_to_end(tmp_path):
   assert report.count("<img ") == 2  # the scene's grid (inputs, relit inputs, methods) and PSNR curves
   assert "data:video/webm;base64," in report and "Table 1" in report
   # Rerun: every job is finished, nothing starts again.
-  again = subprocess.run(argv, capture_output=True, text=True, timeout=600, env=env)
+  again = subprocess.run(argv, capture_output=True, text=True, timeout=600)
   assert again.returncode == 0 and "5 jobs (5 already finished)" in again.stdout

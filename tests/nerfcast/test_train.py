@@ -151,14 +151,10 @@ def _train_cmd(scene, out, steps):
           "--no_progress", "--gin_configs", *GIN_FILES, "--gin_bindings", *bindings]
 
 
-def _env(cache_dir):
-  env = dict(os.environ)
-  env["JAX_NUM_CPU_DEVICES"] = "2"
-  # The three runs compile the same step: a persistent cache pays for it once.
-  env["JAX_COMPILATION_CACHE_DIR"] = str(cache_dir)
-  env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
-  env["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
-  return env
+def _env():
+  # The runs compile the same step: the pytest run's persistent compilation cache (the root
+  # conftest.py, in os.environ) pays for it once.
+  return dict(os.environ, JAX_NUM_CPU_DEVICES="2")
 
 
 def _finished_steps(run):
@@ -177,16 +173,10 @@ RUNNER = str(HERE / "nerfcast_tiny.py")  # the train CLI, batches optionally del
 
 
 @pytest.fixture(scope="module")
-def jax_cache(tmp_path_factory):
-  """One persistent compilation cache for the module's runs: they compile the same step."""
-  return tmp_path_factory.mktemp("jax_cache")
-
-
-@pytest.fixture(scope="module")
-def straight(toy, jax_cache, tmp_path_factory):
+def straight(toy, tmp_path_factory):
   """An uninterrupted run of STEPS steps on 2 devices (the reference of the resume tests)."""
   run = tmp_path_factory.mktemp("straight") / "run"
-  subprocess.run(_train_cmd(toy, run, STEPS), check=True, env=_env(jax_cache), capture_output=True, timeout=600)
+  subprocess.run(_train_cmd(toy, run, STEPS), check=True, env=_env(), capture_output=True, timeout=600)
   return run
 
 
@@ -207,9 +197,9 @@ def _assert_same_run(straight, resumed, steps):
 
 
 @pytest.mark.slow
-def test_resume_after_kill_9_continues_identically(toy, straight, jax_cache, tmp_path):
+def test_resume_after_kill_9_continues_identically(toy, straight, tmp_path):
   killed = tmp_path / "killed"
-  proc = subprocess.Popen(_train_cmd(toy, killed, STEPS), env=_env(jax_cache), stdout=subprocess.DEVNULL,
+  proc = subprocess.Popen(_train_cmd(toy, killed, STEPS), env=_env(), stdout=subprocess.DEVNULL,
                           stderr=subprocess.DEVNULL)
   deadline = time.time() + 600
   while not _finished_steps(killed) and time.time() < deadline and proc.poll() is None:
@@ -218,19 +208,19 @@ def test_resume_after_kill_9_continues_identically(toy, straight, jax_cache, tmp
   proc.wait()
   at_kill = _finished_steps(killed)
   assert at_kill and at_kill[-1] < STEPS, f"kill came too late to test resuming (checkpoints {at_kill})"
-  subprocess.run(_train_cmd(toy, killed, STEPS), check=True, env=_env(jax_cache), capture_output=True, timeout=600)
+  subprocess.run(_train_cmd(toy, killed, STEPS), check=True, env=_env(), capture_output=True, timeout=600)
   _assert_same_run(straight, killed, STEPS)
 
 
 @pytest.mark.slow
-def test_sigterm_checkpoints_exits_and_resumes_identically_also_on_fewer_devices(toy, straight, jax_cache,
+def test_sigterm_checkpoints_exits_and_resumes_identically_also_on_fewer_devices(toy, straight,
                                                                                   tmp_path):
   """SIGTERM mid-run: a checkpoint of the step under way, exit 0. Resumed on the same 2
   devices the run ends as the uninterrupted one; resumed on 1 device (its own resume
   path, another mesh) it reads the same batches and ends at the right step, finite."""
   termed = tmp_path / "termed"
   cmd = [sys.executable, RUNNER] + _train_cmd(toy, termed, STEPS)[3:]  # RUNNER in place of -m nerfcast.train
-  proc = subprocess.Popen(cmd, env=dict(_env(jax_cache), NERFCAST_TEST_BATCH_DELAY="0.1"),
+  proc = subprocess.Popen(cmd, env=dict(_env(), NERFCAST_TEST_BATCH_DELAY="0.1"),
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
   deadline = time.time() + 600
   while not _finished_steps(termed) and time.time() < deadline and proc.poll() is None:
@@ -246,10 +236,10 @@ def test_sigterm_checkpoints_exits_and_resumes_identically_also_on_fewer_devices
 
   other_mesh = tmp_path / "one_device"
   shutil.copytree(termed, other_mesh)
-  subprocess.run(_train_cmd(toy, termed, STEPS), check=True, env=_env(jax_cache), capture_output=True, timeout=600)
+  subprocess.run(_train_cmd(toy, termed, STEPS), check=True, env=_env(), capture_output=True, timeout=600)
   _assert_same_run(straight, termed, STEPS)
 
-  env1 = dict(_env(jax_cache), JAX_NUM_CPU_DEVICES="1")
+  env1 = dict(_env(), JAX_NUM_CPU_DEVICES="1")
   subprocess.run(_train_cmd(toy, other_mesh, STEPS), check=True, env=env1, capture_output=True, timeout=600)
   assert len(json.loads((other_mesh / "run_info.json").read_text())["devices"]) == 1
   state, meta = _restore_raw(other_mesh, STEPS)
