@@ -96,12 +96,9 @@ def _read_run(run: Path):
   step = ckpt.latest_step()
   if step is None:
     raise InputError(run, "training run has no checkpoint")
-  import orbax.checkpoint as ocp
-  out = ckpt.manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
-                                                           record=ocp.args.JsonRestore()))
+  state, record = ckpt.restore_host(step)
   ckpt.close()
-  state = jax.tree.map(np.asarray, out["state"])
-  return {"unet": state["unet"]["ema"], "vae": state["vae"]["ema"]}, out["record"]
+  return {"unet": state["unet"]["ema"], "vae": state["vae"]["ema"]}, record
 
 
 def export(run, out, *, steps: int | None = None, guidance: float | None = None,

@@ -260,6 +260,31 @@ def jit_step(fn, mesh, state_shardings, batch_example, num_scalars: int):
   return jax.jit(fn, in_shardings=in_shardings, out_shardings=(state_shardings, rep), donate_argnums=(0,))
 
 
+# A stage whose steps add up to little work compiles its step at LLVM -O0: XLA:CPU then
+# compiles it in about two thirds of the time, and the slower code costs less than that.
+# Measured on 2 cores (2026-12-21), the tiny test model's steps (0.33 / 0.48 GFLOP):
+# compile 7.1 / 17.1 s -> 5.1 / 11.8 s, a step 150-250 ms -> up to 1.6x that. At 1e10 FLOPs
+# a stage runs a few seconds, so the slowdown stays below the compile time saved; the
+# cpu64 model's stages are thousands of steps of far more and keep the default level.
+SMALL_STAGE_FLOPS = 1e10
+
+
+def step_compiler_options(platform: str, flops_per_step: float, steps: int) -> dict | None:
+  """XLA options of a step program that runs `steps` times (None: the defaults)."""
+  if platform == "cpu" and flops_per_step * steps <= SMALL_STAGE_FLOPS:
+    return {"xla_backend_optimization_level": 0}
+  return None
+
+
+def compile_step(fn, mesh, state_shardings, args, num_scalars: int, steps: int):
+  """jit_step's program compiled for `args` (state, batch, scalars), at the level
+  step_compiler_options picks for `steps` steps of its cost (XLA's estimate)."""
+  lowered = jit_step(fn, mesh, state_shardings, args[1], num_scalars).lower(*args)
+  flops = (lowered.cost_analysis() or {}).get("flops", math.inf)
+  platform = mesh.devices.flat[0].platform
+  return lowered.compile(compiler_options=step_compiler_options(platform, flops, steps))
+
+
 def measure_latent_scale(fns: StepFns, vae_params, batches) -> float:
   """1 / std of VAE latent means over `batches` (so latents have unit variance).
 
@@ -682,20 +707,21 @@ def _stage_loop(run: _Run, state, record, start: int, stop: StopFlag, log: LossL
       _log(f"latent scale measured on data: {latent_scale:.4f}")
     batch = mesh_lib.global_batch(mesh, iterator.next_local(), run.batch_size)
     if k == 0:
-      fn = jit_step(fns.vae_step, mesh, run.shardings, batch, 2)
-      extra = ()
+      step_fn, extra = fns.vae_step, ()
     elif k == run.decoder_k:
-      fn = jit_step(fns.decoder_step, mesh, run.shardings, batch, 3)
-      extra = None  # the stage step, per step below
+      step_fn, extra = fns.decoder_step, None  # the stage step, per step below
     else:
-      fn = jit_step(fns.denoiser_step, mesh, run.shardings, batch, 3)
-      extra = (jnp.float32(latent_scale),)
+      step_fn, extra = fns.denoiser_step, (jnp.float32(latent_scale),)
+    fn = None  # compiled at the stage's first step, for its arguments
     bar = _progress(run.progress, stage_start, stage_end, step, k, stage, run.decoder_k)
     while True:
       t0 = time.perf_counter()
       lr = stage.learning_rate(step - stage_start)
       step_extra = (jnp.int32(step - stage_start),) if extra is None else extra
-      state, metrics = fn(state, batch, step_rng(seed, step), jnp.float32(lr), *step_extra)
+      args = (state, batch, step_rng(seed, step), jnp.float32(lr), *step_extra)
+      if fn is None:
+        fn = compile_step(step_fn, mesh, run.shardings, args, len(args) - 2, stage_end - step)
+      state, metrics = fn(*args)
       loss = float(metrics["loss"])
       if not np.isfinite(loss):
         raise FloatingPointError(f"non-finite loss {loss} at step {step} (stage {k})")
@@ -768,7 +794,7 @@ def configs_from_gin(files, bindings=()) -> dict:
   """What relight gin files (e.g. GIN_DIR / "paper.gin") set, as train would read it.
 
   Returns {"unet": UNetConfig, "vae": VAEConfig, "image_size", "frames" (the largest
-  stage's), "compute_dtype"}; parameters a file leaves unbound take train's defaults.
+  stage's), "stages" (the denoiser stages, Stage), "compute_dtype"}; parameters a file leaves unbound take train's defaults.
   Clears gin before and after; bad files, bindings or values raise InputError naming them.
   """
   import inspect  # noqa: PLC0415
@@ -792,7 +818,8 @@ def configs_from_gin(files, bindings=()) -> dict:
       stages = query("stages")
       stages = [] if stages is gin.REQUIRED else [as_stage(s) for s in stages]
       return {"unet": unet_config, "vae": vae_config, "image_size": query("image_size"),
-              "frames": max((s.frames for s in stages), default=1), "compute_dtype": query("compute_dtype")}
+              "frames": max((s.frames for s in stages), default=1), "stages": stages,
+              "compute_dtype": query("compute_dtype")}
     finally:
       gin.clear_config()
 

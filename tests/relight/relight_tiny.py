@@ -33,8 +33,8 @@ TINY_VAE = VAEConfig(**TINY_VAE_ARGS)
 
 # The trainer tests' run: VAE 2 steps, then N=2 for 5 steps, then N=4 for 5 steps (long enough
 # for test_checkpoint to signal a run in stage 1 and kill it in stage 2; conftest.tiny_run runs it once).
-# A checkpoint every 4 steps, plus those at each stage end: an orbax save of the tiny state takes
-# ~1.5 s on 2 cores, more than a step, and the runs of these tests made one every 2.
+# A checkpoint every 4 steps, plus those at each stage end (a save of the tiny state's 1,079
+# arrays took 1.4 s before relight.checkpoint packed the small ones, 0.1 s since).
 TINY_LR = 3e-3  # every stage's
 TINY_RUN = dict(stages=[{"frames": 2, "steps": 5, "lr": TINY_LR}, {"frames": 4, "steps": 5, "lr": TINY_LR}],
                 vae_stage={"steps": 2, "lr": TINY_LR, "frames": 2}, batch_size=8, image_size=16,
@@ -102,19 +102,20 @@ def read_losses(run_dir):
 
 
 def final_params(run_dir, step=None, like=None):
-  """Numpy params/EMA/opt of a run's checkpoint; `like` (a state of the same
-  structure) gives a one-device target, needed when other processes saved it."""
-  import orbax.checkpoint as ocp
-  mngr = ocp.CheckpointManager(f"{run_dir}/checkpoints")
-  step = mngr.latest_step() if step is None else step
-  target = None
-  if like is not None:
+  """Numpy params/EMA/opt of a run's checkpoint (the latest by default); `like` (a state
+  of the same structure) restores it into that structure, on one device, else nested dicts
+  and lists (relight.checkpoint.Checkpointer.restore_host)."""
+  from relight.checkpoint import Checkpointer
+  ckpt = Checkpointer(f"{run_dir}/checkpoints", save_every=1, use_async=False)
+  step = ckpt.latest_step() if step is None else step
+  if like is None:
+    state, record = ckpt.restore_host(step)
+  else:
     one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=one), like)
-  out = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target),
-                                                   record=ocp.args.JsonRestore()))
-  mngr.close()
-  return jax.tree.map(np.asarray, out["state"]), out["record"]
+    state, record = ckpt.restore(step, target)
+  ckpt.close()
+  return jax.tree.map(np.asarray, state), record
 
 
 def assert_trained_alike(got, want, *, lr, steps, rtol=1e-4, outlier_fraction=1e-3):
