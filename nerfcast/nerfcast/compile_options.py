@@ -29,3 +29,15 @@ def init_options(num_values: int) -> dict:
   if num_values <= INIT_O0_MAX_VALUES:
     return {**COMPILER_OPTIONS, "xla_backend_optimization_level": 0}
   return dict(COMPILER_OPTIONS)
+
+
+# A run of few steps compiles its train step at -O0 (eval.compile_level,
+# Trainer.compile_train_step). Measured on the 2-core box (2026-12-21, shiny_demo, 1 device,
+# cold compile; -O0 on top of COMPILER_OPTIONS):
+#   cpu_small + test_tiny.gin (the tests' model, batch 64, 9.9 MFLOP a step):
+#     compile 9.5 s -> 3.6 s, a step 12 ms -> 33 ms: -O0 pays up to ~280 steps;
+#   cpu_small (batch 1024, 648 MFLOP a step): compile 7.7 s -> 2.7 s, a step 0.25 s -> 1.16 s:
+#     -O0 pays up to ~5 steps.
+# Both break even near 3e9 FLOPs in all; below a third of that the step compiles at -O0.
+SMALL_RUN_FLOPS = 1e9
+

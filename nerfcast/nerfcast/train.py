@@ -47,6 +47,7 @@ from flax import nnx
 from tqdm import tqdm
 
 from eval.atomic import atomic_path, atomic_write_text, check_output_dir
+from eval import compile_level
 from eval import metrics as eval_metrics
 from eval import gin_files
 from eval import sharding
@@ -224,6 +225,7 @@ class Trainer:
     self.batches = data_lib.RayBatches(self.data, self.config.batch_size,
                                        local=sharding.local_batch_slice(self.config.batch_size))
     self._train_step = self._make_train_step()
+    self._compiled_step = None  # compiled at the first step, for the steps the run has left
     self._render_chunk = None
     self._ckpt = None
 
@@ -252,6 +254,18 @@ class Trainer:
 
     return train_step
 
+  def lower_train_step(self, batch, rng):
+    """The train step lowered for (state, batch, rng): jax.stages.Lowered."""
+    return self._train_step.lower(self.state, batch, rng)
+
+  def compile_train_step(self, batch, rng):
+    """The train step compiled for these arguments, at -O0 when the steps left add up to at
+    most compile_options.SMALL_RUN_FLOPS (XLA's cost estimate times the steps)."""
+    lowered = self.lower_train_step(batch, rng)
+    steps = max(self.config.max_steps - self.step, 1)
+    return compile_level.compile_for_run(lowered, self.mesh.devices.flat[0].platform, steps,
+                                         compile_options.SMALL_RUN_FLOPS)
+
   @property
   def model_state(self):
     return self.state["model"]
@@ -263,7 +277,9 @@ class Trainer:
     """One step on the next batch; returns the step's stats (device arrays)."""
     batch = sharding.global_batch(self.mesh, next(self.batches))
     rng = sharding.replicate(self.step_rng(self.step), self.mesh)
-    self.state, stats = self._train_step(self.state, batch, rng)
+    if self._compiled_step is None:
+      self._compiled_step = self.compile_train_step(batch, rng)
+    self.state, stats = self._compiled_step(self.state, batch, rng)
     self.step += 1
     return stats
 

@@ -42,6 +42,7 @@ import numpy as np
 import optax
 from flax import nnx
 
+from eval import compile_level
 from eval.atomic import check_output_dir, claim_output_dir
 from eval.errors import InputError
 from eval.stop import StopFlag
@@ -260,8 +261,7 @@ def jit_step(fn, mesh, state_shardings, batch_example, num_scalars: int):
   return jax.jit(fn, in_shardings=in_shardings, out_shardings=(state_shardings, rep), donate_argnums=(0,))
 
 
-# A stage whose steps add up to little work compiles its step at LLVM -O0: XLA:CPU then
-# compiles it in about two thirds of the time, and the slower code costs less than that.
+# A stage whose steps add up to little work compiles its step at LLVM -O0 (eval.compile_level).
 # Measured on 2 cores (2026-12-21), the tiny test model's steps (0.33 / 0.48 GFLOP):
 # compile 7.1 / 17.1 s -> 5.1 / 11.8 s, a step 150-250 ms -> up to 1.6x that. At 1e10 FLOPs
 # a stage runs a few seconds, so the slowdown stays below the compile time saved; the
@@ -271,18 +271,14 @@ SMALL_STAGE_FLOPS = 1e10
 
 def step_compiler_options(platform: str, flops_per_step: float, steps: int) -> dict | None:
   """XLA options of a step program that runs `steps` times (None: the defaults)."""
-  if platform == "cpu" and flops_per_step * steps <= SMALL_STAGE_FLOPS:
-    return {"xla_backend_optimization_level": 0}
-  return None
+  return compile_level.small_run_options(platform, flops_per_step, steps, SMALL_STAGE_FLOPS)
 
 
 def compile_step(fn, mesh, state_shardings, args, num_scalars: int, steps: int):
   """jit_step's program compiled for `args` (state, batch, scalars), at the level
   step_compiler_options picks for `steps` steps of its cost (XLA's estimate)."""
   lowered = jit_step(fn, mesh, state_shardings, args[1], num_scalars).lower(*args)
-  flops = (lowered.cost_analysis() or {}).get("flops", math.inf)
-  platform = mesh.devices.flat[0].platform
-  return lowered.compile(compiler_options=step_compiler_options(platform, flops, steps))
+  return compile_level.compile_for_run(lowered, mesh.devices.flat[0].platform, steps, SMALL_STAGE_FLOPS)
 
 
 def measure_latent_scale(fns: StepFns, vae_params, batches) -> float:

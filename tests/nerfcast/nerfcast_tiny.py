@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from eval import compile_level
 from nerfcast import losses
 from nerfcast import model as model_lib
 
@@ -68,7 +69,9 @@ def _train_step(cfg, compute_dtype_name):
   model = model_lib.NerfCastModel(cfg, NUM_IMAGES, REFERENCE_IMAGE, rngs=nnx.Rngs(0))
   graphdef, state = nnx.split(model)
 
-  @jax.jit
+  # -O0, as nerfcast's trainer compiles this model's step for a run of few steps
+  # (eval.compile_level); the forward below keeps the renderer's level.
+  @functools.partial(jax.jit, compiler_options=compile_level.O0)
   def step(state, rays, batch, key):
     def loss_fn(state):
       out = nnx.merge(graphdef, state)(rays, rng=key, train=True, compute_dtype=compute_dtype)

@@ -75,8 +75,10 @@ def test_two_processes_match_one_device(tmp_path):
   assert meta_1["step"] == meta_m["step"] == STEPS and meta_1["data"] == meta_m["data"]
   leaves_1, leaves_m = jax.tree.leaves(state_1), jax.tree.leaves(state_m)
   assert len(leaves_1) == len(leaves_m) > 0
+  # atol as test_train.py::test_one_device_and_eight_device_mesh_agree (the 8 devices' other
+  # summation order, through Adam, at the -O0 a 4-step run compiles at).
   for a, b in zip(leaves_1, leaves_m):
-    np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=5e-5)
   row_1 = list(csv.DictReader(open(one / "metrics.csv")))[-1]
   row_m = list(csv.DictReader(open(multi / "metrics.csv")))[-1]
   np.testing.assert_allclose(float(row_m["train_loss"]), float(row_1["train_loss"]), rtol=1e-5)

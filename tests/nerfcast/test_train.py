@@ -69,6 +69,38 @@ def test_init_model_is_the_eager_init_at_either_compile_level(monkeypatch):
   assert "xla_backend_optimization_level" not in compile_options.init_options(2 ** 27)
 
 
+def test_only_short_runs_compile_their_step_at_O0(toy):
+  """compile_options.SMALL_RUN_FLOPS on XLA's cost of the real steps: the tests' tiny model
+  (test_tiny.gin) for a 4-step run compiles at -O0; cpu_small's model at its shipped batch
+  and schedule (cpu_small.gin) keeps the default level, and so does a tiny run of 10^5 steps."""
+  from eval import compile_level
+  from nerfcast import compile_options
+
+  def step_flops(files, bindings):
+    train_lib.parse_gin([str(ROOT / "gin_configs/nerfcast" / f) for f in files], bindings)
+    try:
+      configs = train_lib.configs_from_gin()
+    finally:
+      train_lib.parse_gin([], [])
+    cfg = dataclasses.replace(configs["train"], num_devices=1)
+    trainer = train_lib.Trainer(toy, train_config=cfg, model_config=configs["model"], load_test=False)
+    batch = train_lib.sharding.global_batch(trainer.mesh, trainer.batches.batch(0))
+    rng = train_lib.sharding.replicate(trainer.step_rng(0), trainer.mesh)
+    return compile_level.lowered_flops(trainer.lower_train_step(batch, rng)), cfg
+
+  def level(flops, steps):
+    return compile_level.small_run_options("cpu", flops, steps, compile_options.SMALL_RUN_FLOPS)
+
+  tiny, _ = step_flops(["cpu_small.gin", "test_tiny.gin"], ["TrainConfig.batch_size = 64"])
+  small, small_cfg = step_flops(["cpu_small.gin"], [])
+  # Independent of the rule: a step's work grows with the rays it traces (64 -> 1024 here).
+  assert small_cfg.batch_size == 1024 and small > 8 * tiny > 0
+  assert level(tiny, 4) == compile_level.O0
+  assert level(tiny, 10 ** 5) is None
+  assert level(small, small_cfg.max_steps) is None
+  assert compile_level.small_run_options("gpu", tiny, 4, compile_options.SMALL_RUN_FLOPS) is None
+
+
 def test_one_device_and_eight_device_mesh_agree(toy):
   assert len(jax.devices()) >= 8, "conftest should give 8 CPU devices"
   results = {}
@@ -85,8 +117,12 @@ def test_one_device_and_eight_device_mesh_agree(toy):
   np.testing.assert_allclose(l8, l1, rtol=1e-5)
   assert l1[-1] != l1[0]  # training moved: the comparison is not between two initial states
   flat1, flat8 = jax.tree.leaves(p1), jax.tree.leaves(p8)
+  # The 8 devices sum the batch's gradients in another order; Adam divides by the gradient's
+  # own size, so where a hash entry's gradient is near zero that rounding moves the entry by
+  # up to ~2e-5 in 4 steps (at -O0, the level a 4-step run compiles at). An error in the
+  # sharding moves entries by the step size's order (lr 1e-2).
   for a, b in zip(flat1, flat8):
-    np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(b, a, rtol=1e-4, atol=5e-5)
 
 
 def test_batches_are_a_deterministic_function_of_seed_and_step(toy):
