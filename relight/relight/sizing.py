@@ -44,6 +44,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from eval import compile_level
 from relight import attention as attn_lib
 from relight import mesh as mesh_lib
 from relight import schedule as schedule_lib
@@ -204,7 +205,7 @@ def size_step(*, config: str = "paper", fsdp: int = 1, frames: int | None = None
   report["lower_seconds"] = round(time.perf_counter() - t0, 2)
   report["flops_per_step_unpartitioned"] = _figure(_first(lowered.cost_analysis()), "flops")
   if compile:
-    report.update(_compiled_analyses(lowered, report["devices"]))
+    report.update(_compiled_analyses(lowered, report["devices"], report["platform"]))
     if tpu and report.get("flops_per_device"):  # the step time's floor on the chip
       report["roofline_step_seconds"] = roofline_seconds(tpu.kind, report["flops_per_device"],
                                                          report["bytes_accessed_per_device"])
@@ -225,11 +226,15 @@ def _first(cost):
   return cost or {}
 
 
-def _compiled_analyses(lowered, devices: int) -> dict:
+# The step is compiled to be analysed, never run: on CPU at LLVM -O0, whose XLA memory and
+# cost analyses are those of the default level (the tests' one-level UNet on 8 CPU devices,
+# 2026-12-21: the same temp, argument, output bytes, FLOPs and bytes accessed; compile
+# 21.7 s -> 15.2 s). The TPU compiler keeps its defaults.
+def _compiled_analyses(lowered, devices: int, platform: str) -> dict:
   """Compile; FLOPs, the compiler's time estimate and per-device memory, or why it does not fit."""
   t0 = time.perf_counter()
   try:
-    compiled = lowered.compile()
+    compiled = lowered.compile(compiler_options=dict(compile_level.O0) if platform == "cpu" else None)
   except Exception as err:  # the TPU compiler refuses a program larger than the chip's HBM
     message = str(err)
     if "RESOURCE_EXHAUSTED" not in message and "Ran out of memory" not in message:
