@@ -12,6 +12,7 @@ Measured on the 2-core box, cpu_small's train step at 64 px on the gold knot, co
   model's step in 6.8-8.6 s instead of 10.3-12.4 s (no_reflections 5.0-5.9 s instead of
   7.2-7.9 s), and the step runs no slower.
 """
+from eval import compile_level
 
 COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
@@ -27,7 +28,7 @@ INIT_O0_MAX_VALUES = 1 << 26
 def init_options(num_values: int) -> dict:
   """Compiler options of a program that runs once and writes `num_values` values."""
   if num_values <= INIT_O0_MAX_VALUES:
-    return {**COMPILER_OPTIONS, "xla_backend_optimization_level": 0}
+    return {**COMPILER_OPTIONS, **compile_level.O0}
   return dict(COMPILER_OPTIONS)
 
 

@@ -269,14 +269,9 @@ def jit_step(fn, mesh, state_shardings, batch_example, num_scalars: int):
 SMALL_STAGE_FLOPS = 1e10
 
 
-def step_compiler_options(platform: str, flops_per_step: float, steps: int) -> dict | None:
-  """XLA options of a step program that runs `steps` times (None: the defaults)."""
-  return compile_level.small_run_options(platform, flops_per_step, steps, SMALL_STAGE_FLOPS)
-
-
 def compile_step(fn, mesh, state_shardings, args, num_scalars: int, steps: int):
-  """jit_step's program compiled for `args` (state, batch, scalars), at the level
-  step_compiler_options picks for `steps` steps of its cost (XLA's estimate)."""
+  """jit_step's program compiled for `args` (state, batch, scalars), at -O0 when `steps`
+  steps of its cost (XLA's estimate) add up to at most SMALL_STAGE_FLOPS."""
   lowered = jit_step(fn, mesh, state_shardings, args[1], num_scalars).lower(*args)
   return compile_level.compile_for_run(lowered, mesh.devices.flat[0].platform, steps, SMALL_STAGE_FLOPS)
 
@@ -790,7 +785,8 @@ def configs_from_gin(files, bindings=()) -> dict:
   """What relight gin files (e.g. GIN_DIR / "paper.gin") set, as train would read it.
 
   Returns {"unet": UNetConfig, "vae": VAEConfig, "image_size", "frames" (the largest
-  stage's), "stages" (the denoiser stages, Stage), "compute_dtype"}; parameters a file leaves unbound take train's defaults.
+  stage's), "stages" (the denoiser stages, Stage), "compute_dtype"}; parameters a file
+  leaves unbound take train's defaults.
   Clears gin before and after; bad files, bindings or values raise InputError naming them.
   """
   import inspect  # noqa: PLC0415

@@ -8,6 +8,7 @@ import jax
 import pytest
 from flax import nnx
 
+from eval import compile_level
 from relight import cli, sizing, train, unet
 from required_deps import require
 
@@ -148,19 +149,22 @@ def test_cpu64_sizing_reads_the_shipped_models_gin():
 
 def _step_flops(**kw) -> float:
   step, args, _, _ = sizing.unet_train_step(devices=jax.devices()[:1], **kw)  # batch = the run's
-  return step.lower(*args).cost_analysis()["flops"]
+  return compile_level.lowered_flops(step.lower(*args))
 
 
 def test_only_small_stages_compile_their_step_at_O0():
-  """train.step_compiler_options on XLA's cost of real steps: every cpu64 denoiser stage
+  """train.SMALL_STAGE_FLOPS on XLA's cost of real steps: every cpu64 denoiser stage
   (cpu64.gin; priced at its cheapest step, N = 2 at batch 4, times its shortest stage) keeps
   the default level, and the tests' tiny stages (relight_tiny.TINY_RUN; priced by the UNet
   step on their latents) compile at -O0."""
   from relight_tiny import TINY_RUN, TINY_UNET_ARGS, TINY_VAE  # noqa: PLC0415
+  def level(platform, flops, steps):  # what train.compile_step compiles with
+    return compile_level.small_run_options(platform, flops, steps, train.SMALL_STAGE_FLOPS)
+
   cpu64 = sizing._configs("cpu64")
   cheapest = _step_flops(config="cpu64", frames=min(s.frames for s in cpu64["stages"]), per_device_batch=4)
   assert cheapest > 1e9  # a cost, not a placeholder
-  assert train.step_compiler_options("cpu", cheapest, min(s.steps for s in cpu64["stages"])) is None
+  assert level("cpu", cheapest, min(s.steps for s in cpu64["stages"])) is None
   # The step's cost is the UNet's on the tiny run's latents (16 px through TINY_VAE: 8 x 8);
   # "tiny" sizes its latents with the default VAE's factor, so ask for the image that gives 8 x 8.
   latent = TINY_RUN["image_size"] // TINY_VAE.downsampling
@@ -169,8 +173,8 @@ def test_only_small_stages_compile_their_step_at_O0():
   assert all(s["steps"] <= largest["steps"] for s in TINY_RUN["stages"])  # so the others cost less
   flops = _step_flops(config="tiny", frames=largest["frames"], image_size=image_size,
                       per_device_batch=TINY_RUN["batch_size"], unet_fields=TINY_UNET_ARGS)
-  assert train.step_compiler_options("cpu", flops, largest["steps"]) == {"xla_backend_optimization_level": 0}
-  assert train.step_compiler_options("tpu", 1.0, 1) is None  # only XLA:CPU trades code for compile time
+  assert level("cpu", flops, largest["steps"]) == {"xla_backend_optimization_level": 0}
+  assert level("tpu", 1.0, 1) is None  # only XLA:CPU trades code for compile time
 
 
 def test_the_size_cli_replaces_only_a_sizing_report(tmp_path):
