@@ -68,6 +68,10 @@ BASE_CONFIG = ["cpu_small.gin"]  # --base paper: the Zip-NeRF-size model (gin_co
 
 def _child_init(base_config: str, extra_gin_files: list[str]) -> None:
   import logging
+  from launch.steps import die_with_parent
+  # A bench stopped by a signal must not leave its run training on: it would hold a core
+  # and keep writing into the bench's folder.
+  die_with_parent()
   logging.basicConfig(level=logging.WARNING)
   BASE_CONFIG[0] = base_config
   EXTRA_GIN_FILES[:] = extra_gin_files

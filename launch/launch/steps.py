@@ -27,8 +27,9 @@ class StepFailed(RuntimeError):
     self.code = code
 
 
-def _die_with_parent() -> None:
-  """Runs in the child before exec: SIGKILL it when the process that started it dies.
+def die_with_parent() -> None:
+  """SIGKILLs the calling process when the process that started it dies (Linux; elsewhere
+  nothing). Run in a child: before exec (run_step's preexec_fn) or first thing in a worker.
 
   A sweep worker killed with kill -9 must not leave its training subprocess running
   (and writing into the job folder) behind it: a rerun would then race it.
@@ -67,7 +68,7 @@ def run_step(run_dir: Path, name: str, action: Sequence[str] | Callable[[], obje
       f.flush()
       proc = subprocess.Popen(list(map(str, action)), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                               env={**os.environ, **(env or {})}, text=True, bufsize=1, cwd=cwd,
-                              preexec_fn=_die_with_parent if sys.platform == "linux" else None)
+                              preexec_fn=die_with_parent if sys.platform == "linux" else None)
       for line in proc.stdout:
         f.write(line)
         # Progress bars redraw with \r; show the step's own summary lines only.

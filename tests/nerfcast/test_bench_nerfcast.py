@@ -68,3 +68,37 @@ def test_base_paper_layers_the_variants_on_zip_nerf_sizes(bench):
   finally:
     bench.BASE_CONFIG[0] = "cpu_small.gin"
     gin.clear_config()
+
+
+def test_a_killed_bench_leaves_no_run_behind(tmp_path):
+  # Each run goes to a fresh worker process (in_fresh_process). Killed with kill -9 (or stopped
+  # by a signal), the bench must take that worker with it, not leave it training on a core.
+  import os
+  import signal
+  import subprocess
+  import sys
+  import time
+
+  import psutil
+  script = (f"import sys, time; sys.path.insert(0, {str(ROOT / 'bench')!r}); import bench_nerfcast; "
+            "bench_nerfcast.in_fresh_process(time.sleep, 120)")
+  parent = subprocess.Popen([sys.executable, "-c", script], env={**os.environ, "PYTHONUNBUFFERED": "1"})
+  workers = []
+  try:
+    deadline = time.time() + 120
+    while not workers:  # the worker that runs time.sleep (the spawn's resource tracker aside)
+      assert parent.poll() is None and time.time() < deadline, "the bench's worker never started"
+      workers = [p for p in psutil.Process(parent.pid).children()
+                 if "spawn_main" in " ".join(p.cmdline())]
+      time.sleep(0.2)
+    time.sleep(3)  # past the worker's initializer (where it asks to die with its parent)
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    gone, alive = psutil.wait_procs(workers, timeout=20)
+    assert not alive, f"worker {[p.pid for p in alive]} outlived the killed bench"
+  finally:
+    for p in workers:
+      if p.is_running():
+        p.kill()
+    if parent.poll() is None:
+      parent.kill()
