@@ -12,6 +12,7 @@ RELIGHT_TEST_BATCH_DELAY seconds of sleep before each batch (so a test can signa
 run mid-stage); the model is the one the bindings select, nothing is swapped in.
 """
 import csv
+import functools
 import json
 import sys
 from pathlib import Path
@@ -19,6 +20,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from eval import compile_level
 from relight.unet import UNetConfig
 from relight.vae import VAEConfig
 
@@ -40,6 +42,10 @@ TINY_RUN = dict(stages=[{"frames": 2, "steps": 5, "lr": TINY_LR}, {"frames": 4, 
                 vae_stage={"steps": 2, "lr": TINY_LR, "frames": 2}, batch_size=8, image_size=16,
                 ema_decay=0.9, checkpoint_every=4, progress=False, seed=3,
                 unet_config=TINY_UNET, vae_config=TINY_VAE)
+# The tests' own jits of a whole step of the tiny models (a few runs each) compile at LLVM -O0,
+# as relight's trainer compiles those steps for a stage of few steps (train.compile_step,
+# eval.compile_level): the same program, compiled in about two thirds of the time.
+jit_step = functools.partial(jax.jit, compiler_options=compile_level.O0)
 STAGE1_END = TINY_RUN["vae_stage"]["steps"] + TINY_RUN["stages"][0]["steps"]  # 7
 TOTAL_STEPS = STAGE1_END + TINY_RUN["stages"][1]["steps"]  # 12
 # The xdist group of the modules that share conftest.tiny_run (one worker makes it once).

@@ -112,7 +112,7 @@ def test_stage_transition_continues_params_and_optimizer(dataset, tiny_run, tmp_
   assert batch["inputs"].shape[1] == 4  # stage 2's N
   fns = train.StepFns(ugraph, urest, vgraph, vrest, None, None, schedule.NoiseSchedule(), 0.9, 0, 0.0, jnp.float32)
 
-  @jax.jit  # one program: the real UNet op by op would compile each op
+  @relight_tiny.jit_step  # one program: the real UNet op by op would compile each op
   def reference_grads(unet_params, vae_params):
     latent_batch = fns.encode(vae_params, batch, record["latent_scale"])
     loss = lambda p: losses.diffusion_loss(nnx.merge(ugraph, p, urest), latent_batch,
@@ -165,7 +165,7 @@ def test_denoiser_step_trains_guidance_by_masking_the_reference(dataset, one_dev
   batch = jax.tree.map(jnp.asarray, it.next_local())
   flipped = dict(batch, inputs=batch["inputs"].at[:, 0].multiply(-1), targets=batch["targets"].at[:, 0].multiply(-1))
 
-  @jax.jit  # drop_prob traced: one program for both settings
+  @relight_tiny.jit_step  # drop_prob traced: one program for both settings
   def step(batch, drop_prob):
     fns = train.StepFns(ugraph, urest, vgraph, vrest, tx, tx, schedule.NoiseSchedule(), RUN["ema_decay"],
                         0.0, drop_prob, jnp.float32)

@@ -40,7 +40,7 @@ def _leaves_equal(a, b):
 
 def test_decoder_stage_changes_the_decoder_alone(setup):
   fns, state, batch = setup
-  new, metrics = jax.jit(fns.decoder_step)(state, batch, jax.random.key(0), jnp.float32(1e-2), jnp.int32(0))
+  new, metrics = relight_tiny.jit_step(fns.decoder_step)(state, batch, jax.random.key(0), jnp.float32(1e-2), jnp.int32(0))
   assert np.isfinite(float(metrics["loss"]))
   for part in ("params", "ema"):
     assert _leaves_equal(new["vae"][part]["encoder"], state["vae"][part]["encoder"])
@@ -54,7 +54,7 @@ def test_decoder_stage_changes_the_decoder_alone(setup):
 
 def test_unet_ema_warms_up_from_the_first_denoiser_step(setup):
   fns, state, batch = setup
-  new, _ = jax.jit(fns.denoiser_step)(state, batch, jax.random.key(1), jnp.float32(1e-2), jnp.float32(1.0))
+  new, _ = relight_tiny.jit_step(fns.denoiser_step)(state, batch, jax.random.key(1), jnp.float32(1e-2), jnp.float32(1.0))
   before = jax.tree.leaves(state["unet"]["ema"])
   params = jax.tree.leaves(new["unet"]["params"])
   after = jax.tree.leaves(new["unet"]["ema"])

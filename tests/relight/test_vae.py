@@ -6,6 +6,7 @@ import optax
 import pytest
 from flax import nnx
 
+import relight_tiny
 from relight import losses
 from relight import train
 from relight import vae as vae_lib
@@ -127,7 +128,7 @@ def test_vae_stage_lpips_term_is_evals_lpips(vae, images):
   state = {"vae": train.init_part(params, tx), "step": jnp.zeros((), jnp.int32)}
   batch = {"inputs": jnp.asarray(images[None, :2]), "targets": jnp.asarray(images[None, 2:])}
   rng = jax.random.PRNGKey(3)
-  new_state, stats = jax.jit(fns.vae_step)(state, batch, rng, jnp.float32(1e-3))
+  new_state, stats = relight_tiny.jit_step(fns.vae_step)(state, batch, rng, jnp.float32(1e-3))
   recon, mean, logvar = nnx.merge(graph, params, rest)(jnp.asarray(images), rng)
   expected_lpips = float(jnp.mean(lpips_lib.lpips((np.asarray(recon) + 1) / 2, (images + 1) / 2)))
   assert expected_lpips > 0.01  # an untrained VAE's reconstruction is far off
@@ -138,7 +139,7 @@ def test_vae_stage_lpips_term_is_evals_lpips(vae, images):
   assert np.isfinite(float(stats["grad_norm"])) and float(stats["grad_norm"]) > 0
   # Off by default: no "lpips" statistic, a smaller loss.
   plain = train.StepFns(None, None, graph, rest, tx, None, None, 0.9, kl_weight, 0.1, jnp.float32)
-  _, plain_stats = jax.jit(plain.vae_step)(state, batch, rng, jnp.float32(1e-3))
+  _, plain_stats = relight_tiny.jit_step(plain.vae_step)(state, batch, rng, jnp.float32(1e-3))
   assert "lpips" not in plain_stats
   np.testing.assert_allclose(float(plain_stats["loss"]), l1 + kl_weight * kl, rtol=1e-4)
 
