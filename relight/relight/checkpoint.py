@@ -75,18 +75,23 @@ def _from_host(value: np.ndarray, sharding):
   return jax.make_array_from_callback(value.shape, sharding, lambda index: value[index])
 
 
+def _leaf_entry(path, x) -> dict:
+  """What names a leaf in the layout (and must match a restore target's): path, shape, dtype."""
+  return {"path": _path_json(path), "shape": list(x.shape), "dtype": np.dtype(x.dtype).name}
+
+
 def pack(state):
   """(arrays, packed, layout) of a state whose leaves are jax Arrays: the unpacked arrays
   by name, one 1-D array per dtype of the packed ones (replicated like them), and the layout."""
   flat = jax.tree_util.tree_flatten_with_path(state)[0]
-  arrays, parts, leaves, replicate = {}, {}, [], None
+  arrays, parts, ends, leaves, replicate = {}, {}, {}, [], None
   for i, (path, x) in enumerate(flat):
-    entry = {"path": _path_json(path), "shape": list(x.shape), "dtype": np.dtype(x.dtype).name}
+    entry = _leaf_entry(path, x)
     if _packable(x):
-      group = parts.setdefault(entry["dtype"], [])
-      entry["packed"] = entry["dtype"]
-      entry["offset"] = sum(p.size for p in group)
-      group.append(_local_copy(x).ravel())
+      name = entry["packed"] = entry["dtype"]
+      entry["offset"] = ends.get(name, 0)
+      ends[name] = entry["offset"] + x.size
+      parts.setdefault(name, []).append(_local_copy(x).ravel())
       replicate = replicate or _replicated(x.sharding)
     else:
       entry["array"] = f"a{i}"
@@ -192,8 +197,8 @@ class Checkpointer:
       return out["state"], out["record"]
     layout = self._layout(step)
     flat, treedef = jax.tree_util.tree_flatten_with_path(abstract_state)
-    want = [(_path_json(p), list(x.shape), np.dtype(x.dtype).name) for p, x in flat]
-    got = [(e["path"], e["shape"], e["dtype"]) for e in layout["leaves"]]
+    want = [_leaf_entry(p, x) for p, x in flat]
+    got = [{k: e[k] for k in ("path", "shape", "dtype")} for e in layout["leaves"]]
     if want != got:
       k = next((k for k, (w, g) in enumerate(zip(want, got)) if w != g), min(len(want), len(got)))
       leaf = lambda leaves: leaves[k] if k < len(leaves) else "no leaf"
