@@ -2,7 +2,7 @@
 
   python bench/bench_relight_quality.py --checkpoint relight/checkpoints/cpu64 \
       [--heldout DIR] [--group-sizes 1 2 4 8] [--steps 1 4 20] [--guidance 1 2] \
-      [--out runs/bench_relight_quality] [--quick]
+      [--change-blur-px 2 3] [--out runs/bench_relight_quality] [--quick]
 
 The held-out set (unless --heldout names one) is rendered once by datagen from
 gin_configs/datagen/heldout_relight.gin into OUT/heldout: 4 procedural objects of a
@@ -20,7 +20,9 @@ PSNR/SSIM/LPIPS at the model's resolution, next to
     the best per-view affine colour map, and a gain per 8 x 8 pixel block,
 and the model relighting groups of N = 1, 2, 4, 8 views jointly (each group is the
 reference plus N views; parameters do not depend on N), then the sampler steps and
-guidance scales at the largest N with their seconds (error against run time).
+guidance scales at the largest N with their seconds (error against run time), and with
+--change-blur-px the largest N with each view's change over its conditioning image low-passed
+inside the mask (relight.conditioning.low_passed_change) by each sigma.
 """
 from __future__ import annotations
 
@@ -111,12 +113,14 @@ def composed_ceiling(model, scenes: list[dict], conditioning_inputs: list[np.nda
   return out
 
 
-def relight_all(model, scenes, group_size, steps, guidance, sampler) -> tuple[list[np.ndarray], float]:
+def relight_all(model, scenes, group_size, steps, guidance, sampler,
+                change_blur_px=None) -> tuple[list[np.ndarray], float]:
   from relight import cli as relight_cli
   preds, t0 = [], time.perf_counter()
   for s in scenes:
     relit = relight_cli.relight_views(model, s["inputs"], s["c2w"], s["K"], s["ref"], group_size,
-                                      steps=steps, guidance=guidance, sampler=sampler, masks=s["masks"])
+                                      steps=steps, guidance=guidance, sampler=sampler, masks=s["masks"],
+                                      change_blur_px=change_blur_px)
     pred = s["inputs"].copy()  # the reference keeps its pixels (and is not scored)
     for v, img in relit.items():
       pred[v] = img
@@ -133,6 +137,8 @@ def main(argv=None) -> int:
   p.add_argument("--steps", type=int, nargs="+", default=None, help="sampler steps (default: the checkpoint's)")
   p.add_argument("--guidance", type=float, nargs="+", default=None, help="CFG scales (default: the checkpoint's)")
   p.add_argument("--sampler", default="ddim", choices=("ddim", "dpmpp2m"))
+  p.add_argument("--change-blur-px", type=float, nargs="+", default=[],
+                 help="also score N = max with each view's change low-passed by these sigmas (pixels)")
   p.add_argument("--out", type=Path, default=ROOT / "runs" / "bench_relight_quality")
   p.add_argument("--quick", action="store_true", help="N = 1 and 8 only, the default steps only")
   p.add_argument("--overwrite", action="store_true", help="write into an existing --out that is not this bench's folder")
@@ -190,6 +196,9 @@ def main(argv=None) -> int:
       if (steps, guidance) != (steps_list[0], guidance_list[0]):
         preds, seconds = relight_all(model, scenes, n + 1, steps, guidance, a.sampler)
         add("model", n, steps, guidance, preds, seconds)
+  for sigma in a.change_blur_px:
+    preds, seconds = relight_all(model, scenes, n + 1, steps_list[0], guidance_list[0], a.sampler, sigma)
+    add(f"model, change low-passed {sigma:g} px", n, steps_list[0], guidance_list[0], preds, seconds)
 
   ident, transfer_row = rows[0], rows[1]
   print(f"\n== relit non-reference views vs relit_gt: {heldout} ({len(scenes)} scenes: "
@@ -203,7 +212,7 @@ def main(argv=None) -> int:
                  f"| {r['ssim']:5.3f} | {r['lpips']:5.3f} | {r['psnr_standard']:9.2f} | {r['psnr_shiny']:10.2f} "
                  f"| {r['seconds']:7.1f} |")
   print("\n".join(lines))
-  best = max((r for r in rows if r["method"] == "model"), key=lambda r: r["psnr"])
+  best = max((r for r in rows if r["method"].startswith("model")), key=lambda r: r["psnr"])
   vae = rows[2]
   checks = [
       (f"PSNR >= 20 dB ({best['psnr']:.2f})", best["psnr"] >= 20),
@@ -217,7 +226,7 @@ def main(argv=None) -> int:
   if len(by_n) > 1:
     checks.append((f"N = {max(by_n)} beats N = {min(by_n)} ({by_n[max(by_n)]:.2f} vs {by_n[min(by_n)]:.2f})",
                    by_n[max(by_n)] > by_n[min(by_n)]))
-  print("\ntargets (best model row: N=%s steps=%s w=%s):" % (best["N"], best["steps"], best["guidance"]))
+  print("\ntargets (best model row: %s, N=%s steps=%s w=%s):" % (best["method"], best["N"], best["steps"], best["guidance"]))
   for text, ok in checks:
     print(f"  [{'x' if ok else ' '}] {text}")
   from eval.atomic import atomic_write_text

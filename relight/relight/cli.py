@@ -102,21 +102,25 @@ def _read_run(run: Path):
 
 
 def export(run, out, *, steps: int | None = None, guidance: float | None = None,
-           overwrite: bool = False) -> Path:
+           change_blur_px: float | None = None, overwrite: bool = False) -> Path:
   """Inference checkpoint (EMA weights + record) of a training run's latest step.
 
   The record (EXPORT_FILE) is written last: it marks a finished export, which a
   rerun may replace; any other existing `out` is refused unless overwrite.
-  steps, guidance: the sampler settings the export was validated with (the held-out
-  bench's choice); recorded as the record's "inference" entry, the CLI's defaults.
+  steps, guidance, change_blur_px: the sampler settings and the low-pass of the relit views'
+  change the export was validated with; recorded as the record's "inference" entry, the CLI's
+  defaults.
   """
   check_output_dir(out, EXPORT_FILE, overwrite)
   params, record = _read_run(Path(run))
   if record.get("latent_scale") is None:
     raise InputError(run, "run has not reached a denoiser stage (no latent scale yet)")
-  if steps is not None or guidance is not None:
-    record = dict(record, inference={"steps": 20 if steps is None else int(steps),
-                                     "guidance": 3.0 if guidance is None else float(guidance)})
+  if steps is not None or guidance is not None or change_blur_px is not None:
+    inference = {"steps": 20 if steps is None else int(steps),
+                 "guidance": 3.0 if guidance is None else float(guidance)}
+    if change_blur_px is not None:
+      inference["change_blur_px"] = _check_change_blur(change_blur_px, "change_blur_px")
+    record = dict(record, inference=inference)
   # float16 on disk halves the export (the CPU model: 29 -> 15 MB); load_model casts back to
   # the modules' float32, and inference does not see the 1e-3 relative rounding.
   half = lambda tree: {k: v.astype(np.float16) if v.dtype == np.float32 else v for k, v in _flat(tree).items()}
@@ -156,6 +160,7 @@ def load_model(checkpoint) -> LoadedModel:
     raise InputError(checkpoint, f"neither an export ({EXPORT_FILE}) nor a training run (checkpoints/)")
   if record.get("latent_scale") is None:
     raise InputError(checkpoint, "checkpoint has no latent scale (VAE stage only)")
+  _check_change_blur((record.get("inference") or {}).get("change_blur_px", 0.0), checkpoint)
   try:
     unet_cfg = _config(unet_lib.UNetConfig, record["unet_config"])
     vae_cfg = _config(vae_lib.VAEConfig, record["vae_config"])
@@ -176,6 +181,19 @@ def inference_defaults(model: LoadedModel) -> tuple[int, float]:
   else 20 steps at guidance 3 (the paper's sampler settings)."""
   chosen = model.record.get("inference") or {}
   return int(chosen.get("steps", 20)), float(chosen.get("guidance", 3.0))
+
+
+def change_blur_default(model: LoadedModel) -> float:
+  """The Gaussian sigma in pixels, at the model's resolution, that its relit views' change is
+  low-passed by (conditioning.low_passed_change): the record's "inference" entry's
+  "change_blur_px", chosen on training scenes when it was exported; 0 (none) if absent."""
+  return float((model.record.get("inference") or {}).get("change_blur_px", 0.0))
+
+
+def _check_change_blur(sigma, where) -> float:
+  if isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not np.isfinite(sigma) or sigma < 0:
+    raise InputError(where, f"change_blur_px={sigma!r}: expected a finite number of pixels >= 0")
+  return float(sigma)
 
 
 # ----------------------------------------------------------------------------- relighting
@@ -240,17 +258,21 @@ def _relight_group(model: LoadedModel, inputs, c2w, intrinsics, *, steps, guidan
 
 
 def relight_views(model: LoadedModel, inputs, camera_to_world, intrinsics, reference: int, group_size: int,
-                  *, steps, guidance, sampler, seed=0, progress=False, masks=None) -> dict:
+                  *, steps, guidance, sampler, seed=0, progress=False, masks=None,
+                  change_blur_px=None) -> dict:
   """Relights every view of one scene at the model's resolution in groups with the reference.
 
   inputs [V, S, S, 3] in [-1, 1], camera_to_world [V, 4, 4], intrinsics [V, 3, 3] (pixels of S),
   masks [V, S, S] foreground coverage or None (all foreground): a model trained on
   colour-transferred inputs (its record's "color_transfer_inputs") gets them so here too.
+  change_blur_px: sigma of the low-pass of each view's change over its conditioning image inside
+  the mask (conditioning.low_passed_change); None takes the checkpoint's (change_blur_default).
   Returns {view: relit [S, S, 3] in [-1, 1]} for every view but the reference.
   """
   groups = relight_groups(len(inputs), reference, group_size)
+  sigma = change_blur_default(model) if change_blur_px is None else _check_change_blur(change_blur_px, "change_blur_px")
+  masks = np.ones(inputs.shape[:3], np.float32) if masks is None else masks
   if model.record.get("color_transfer_inputs"):
-    masks = np.ones(inputs.shape[:3], np.float32) if masks is None else masks
     inputs = data_lib.color_transferred(inputs, masks, reference)
   relit = {}
   from tqdm import tqdm
@@ -261,16 +283,18 @@ def relight_views(model: LoadedModel, inputs, camera_to_world, intrinsics, refer
     out = _relight_group(model, inputs[padded], camera_to_world[padded], intrinsics[padded],
                          steps=steps, guidance=guidance, sampler=sampler, rng=jax.random.fold_in(rng, g))
     for k, v in enumerate(group[1:], start=1):
-      relit[v] = out[k]
+      relit[v] = np.clip(np.asarray(conditioning.low_passed_change(out[k], inputs[v], masks[v], sigma)),
+                         -1.0, 1.0) if sigma > 0 else out[k]
   return relit
 
 
 def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=None, steps=None,
                   guidance=None, sampler="ddim", seed=0, progress=True, log=print,
-                  overwrite=False) -> dict:
+                  overwrite=False, change_blur_px=None) -> dict:
   """Relights scene_dir into out_dir (see module doc). Returns a summary dict.
 
-  steps, guidance: None takes the checkpoint's validated settings (inference_defaults).
+  steps, guidance, change_blur_px: None takes the checkpoint's validated settings
+  (inference_defaults, change_blur_default).
   """
   scene = load_scene(scene_dir)
   train_frames = scene.frames_in("train")
@@ -289,6 +313,7 @@ def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=
   default_steps, default_guidance = inference_defaults(model)
   steps = default_steps if steps is None else int(steps)
   guidance = default_guidance if guidance is None else float(guidance)
+  change_blur_px = change_blur_default(model) if change_blur_px is None else float(change_blur_px)
   group_size = model.frames if group_size is None else int(group_size)
   groups = relight_groups(len(train_frames), ref, group_size)  # validates group_size
   size = model.image_size
@@ -300,7 +325,8 @@ def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=
   intrinsics = data_lib.scale_intrinsics(srgb.intrinsics, size / srgb.width)
   masks = None if srgb.masks is None else data_lib.box_downsample(srgb.masks[..., None], size)[..., 0]
   relit = relight_views(model, inputs, srgb.camera_to_world, intrinsics, ref, group_size, steps=steps,
-                        guidance=guidance, sampler=sampler, seed=seed, progress=progress, masks=masks)
+                        guidance=guidance, sampler=sampler, seed=seed, progress=progress, masks=masks,
+                        change_blur_px=change_blur_px)
   ref_id = train_frames[ref].illumination
   with atomic_dir(out_dir, RELIGHT_MARKER, {"reference": ref, "groups": groups}, overwrite=overwrite) as tmp:
     shutil.copytree(scene.root, tmp, dirs_exist_ok=True)
@@ -317,7 +343,8 @@ def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=
       frame.image, frame.color_space = rel, "srgb"
     out_scene.provenance = dict(out_scene.provenance, relight={
         "checkpoint": str(checkpoint), "reference": ref, "groups": groups, "steps": steps,
-        "guidance": guidance, "sampler": sampler, "model_image_size": size})
+        "guidance": guidance, "change_blur_px": change_blur_px, "sampler": sampler,
+        "model_image_size": size})
     save_scene(out_scene, tmp)
   log(f"relight: relit {len(train_frames) - 1} views in {len(groups)} groups of <= {group_size} "
       f"(reference {ref}) -> {out_dir}")
@@ -325,6 +352,17 @@ def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=
 
 
 # ----------------------------------------------------------------------------- main
+
+
+def _pixels(text: str) -> float:
+  """argparse type: a finite number of pixels >= 0."""
+  try:
+    value = float(text)
+  except ValueError:
+    value = float("nan")
+  if not np.isfinite(value) or value < 0:
+    raise argparse.ArgumentTypeError(f"expected a finite number of pixels >= 0, got {text!r}")
+  return value
 
 
 def _json_object(text: str) -> dict:
@@ -356,6 +394,9 @@ def main(argv=None) -> int:
   p.add_argument("--guidance", type=float, default=None,
                  help="classifier-free guidance scale (default: the checkpoint's validated setting)")
   p.add_argument("--sampler", default="ddim", choices=("ddim", "dpmpp2m"))
+  p.add_argument("--change-blur-px", type=_pixels, default=None,
+                 help="sigma (pixels at the model's size) of the low-pass of each relit view's change "
+                      "inside its mask; 0: none (default: the checkpoint's)")
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--no-progress", action="store_true")
   e = sub.add_parser("export", help="inference checkpoint from a training run")
@@ -366,6 +407,8 @@ def main(argv=None) -> int:
   e.add_argument("--steps", type=int_at_least(1), default=None,
                  help="validated sampler steps (recorded as the default)")
   e.add_argument("--guidance", type=float, default=None, help="validated guidance scale (recorded as the default)")
+  e.add_argument("--change-blur-px", type=_pixels, default=None,
+                 help="validated low-pass sigma of the relit views' change (recorded as the default)")
   s = sub.add_parser("size", help="paper-size sizing report (eval_shape + compile for a TPU slice or a CPU mesh)")
   from relight.sizing import CONFIG_NAMES  # noqa: PLC0415  (the size command's presets)
   s.add_argument("--config", default="paper", choices=CONFIG_NAMES)
@@ -396,9 +439,9 @@ def _run(args) -> None:
     relight_scene(args.checkpoint, args.scene, args.out, reference=args.reference,
                   group_size=args.group_size, steps=args.steps, guidance=args.guidance,
                   sampler=args.sampler, seed=args.seed, progress=not args.no_progress,
-                  overwrite=args.overwrite)
+                  overwrite=args.overwrite, change_blur_px=args.change_blur_px)
   elif args.command == "export":
-    print(f"exported {export(args.run, args.out, steps=args.steps, guidance=args.guidance, overwrite=args.overwrite)}")
+    print(f"exported {export(args.run, args.out, steps=args.steps, guidance=args.guidance, change_blur_px=args.change_blur_px, overwrite=args.overwrite)}")
   else:
     from relight import sizing
     check_output_file(args.out)  # before minutes of compiling

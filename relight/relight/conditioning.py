@@ -87,3 +87,45 @@ def compose(vae, z, cond_latents, inputs, latent_scale, *, residual, pixel_resid
 
 _build_jit = nnx.jit(build)
 _compose_jit = nnx.jit(compose, static_argnames=("residual", "pixel_residual"))
+
+
+def gaussian_blur_matrix(size, sigma, truncate=4.0):
+  """[size, size] 1-D Gaussian blur with zero padding: out = M @ x along one axis.
+
+  The kernel is scipy.ndimage's: radius int(truncate * sigma + 0.5), normalised over the
+  whole radius (pixels past the border count as zeros).
+  """
+  radius = int(truncate * float(sigma) + 0.5)
+  offsets = jnp.arange(-radius, radius + 1, dtype=jnp.float32)
+  kernel = jnp.exp(-0.5 * (offsets / sigma)**2)
+  kernel = kernel / jnp.sum(kernel)
+  dist = jnp.arange(size)[None, :] - jnp.arange(size)[:, None]  # column - row
+  return jnp.where(jnp.abs(dist) <= radius, kernel[jnp.clip(dist + radius, 0, 2 * radius)], 0.0)
+
+
+def low_passed_change(relit, conditioning, masks, sigma):
+  """The relit images with the change the model made to its conditioning images low-passed
+  inside the object: cond + blur_mask(relit - cond), a Gaussian of `sigma` pixels normalised
+  by the mask's own blur, so the background neither leaks in nor dims the border.
+
+  Why: relighting changes shading, which varies slowly over the image (a gain fitted per 8 x 8
+  block of relit_gt beats any global recolouring, docs/relight_train.md), while the VAE
+  decoder's differences between decode(cond + z) and decode(cond) carry pixel-scale speckle
+  that a field fitted to the relit views reproduces.
+
+  relit, conditioning [..., S, S, 3]; masks [..., S, S] coverage in [0, 1]; sigma >= 0 (0: the
+  relit images unchanged). Pixels blend by their coverage: background pixels keep `relit`.
+  -> [..., S, S, 3] float32.
+  """
+  relit = jnp.asarray(relit, jnp.float32)
+  if not sigma > 0:
+    return relit
+  cond = jnp.asarray(conditioning, jnp.float32)
+  w = jnp.clip(jnp.asarray(masks, jnp.float32), 0.0, 1.0)[..., None]
+  rows = gaussian_blur_matrix(relit.shape[-3], sigma)
+  cols = gaussian_blur_matrix(relit.shape[-2], sigma)
+  blur = lambda x: jnp.einsum("ij,...jkc,lk->...ilc", rows, x, cols)
+  change = relit - cond
+  # Where the blurred mask is ~0 the coverage w is 0 too (w <= its own blur's support).
+  smooth = blur(w * change) / jnp.maximum(blur(w), 1e-6)
+  return cond + w * smooth + (1.0 - w) * change

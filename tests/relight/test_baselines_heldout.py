@@ -100,3 +100,36 @@ def test_oracle_gain_recovers_a_blockwise_shading():
   targets = np.where(masks[..., None] > 0.5, images * shading, images)
   out = baselines.oracle_gain(images, targets, masks, cell=4)
   np.testing.assert_allclose(out, np.clip(targets, 0, 1), atol=1e-9)
+
+
+def test_low_passed_change_is_scipys_masked_gaussian_of_the_change():
+  """cond + (G * (m d)) / (G * m) inside a binary mask, relit outside; G scipy's Gaussian
+  with zero padding, on a non-square image so rows and columns cannot be swapped."""
+  from scipy import ndimage
+  rng = np.random.default_rng(3)
+  relit, cond = rng.uniform(-1, 1, (2, 2, 20, 27, 3))
+  masks = (rng.uniform(size=(2, 20, 27)) > 0.3).astype(np.float64)
+  for sigma in (0.7, 2.0, 3.0):
+    out = np.asarray(conditioning.low_passed_change(relit, cond, masks, sigma))
+    change = relit - cond
+    for v in range(2):
+      blur = lambda x: ndimage.gaussian_filter(x, sigma, mode="constant", truncate=4.0)
+      smooth = np.stack([blur(change[v, ..., c] * masks[v]) for c in range(3)], -1) / blur(masks[v])[..., None]
+      want = np.where(masks[v][..., None] > 0, cond[v] + smooth, relit[v])
+      np.testing.assert_allclose(out[v], want, atol=2e-6)
+
+
+def test_low_passed_change_keeps_a_constant_change_and_handles_empty_masks():
+  rng = np.random.default_rng(4)
+  cond = rng.uniform(-1, 1, (16, 16, 3))
+  masks = np.zeros((16, 16))
+  masks[3:9, 5:14] = 1.0
+  shift = np.array([0.2, -0.1, 0.05])
+  out = np.asarray(conditioning.low_passed_change(cond + shift, cond, masks, 3.0))
+  np.testing.assert_allclose(out, cond + shift, atol=1e-5)  # the mask's border does not dim it
+  relit = rng.uniform(-1, 1, (16, 16, 3))
+  empty = np.asarray(conditioning.low_passed_change(relit, cond, np.zeros((16, 16)), 3.0))
+  assert np.all(np.isfinite(empty))
+  np.testing.assert_allclose(empty, relit, atol=1e-6)  # nothing to smooth: the relit view as it was
+  np.testing.assert_array_equal(np.asarray(conditioning.low_passed_change(relit, cond, masks, 0.0)),
+                                relit.astype(np.float32))

@@ -120,3 +120,42 @@ def test_export_keys_match_list_indices_after_orbax():
   np.testing.assert_array_equal(tree["down"][1]["w"], [2.0, 2.0, 2.0])
   with pytest.raises(Exception, match="lacks or mis-shapes"):
     cli._unflat({"down": {0: {"w": np.zeros(5)}}}, cli._flat(restored), "ckpt")
+
+
+def test_change_blur_is_recorded_applied_to_the_change_and_validated(tiny_run, tmp_path):
+  """An export's change_blur_px is the CLI's default; relit views are then the conditioning
+  image plus scipy's masked Gaussian of the unfiltered model's change (inside the mask)."""
+  import json
+  from scipy import ndimage
+  from relight import data as data_lib
+  sigma = 1.5
+  export = cli.export(tiny_run.dir, tmp_path / "blur", steps=2, guidance=1.0, change_blur_px=sigma)
+  model = cli.load_model(export)
+  assert cli.change_blur_default(model) == sigma
+  size = model.image_size
+  write_toy_scene(tmp_path / "s", num_train=4, num_test=1, size=size, seed=2)
+  split = load_split(load_scene(tmp_path / "s"), "train", color_space="srgb")
+  inputs = np.clip(split.images, 0, 1) * 2 - 1
+  masks = np.ones(inputs.shape[:3]) if split.masks is None else split.masks
+  masks = (masks > 0.5).astype(np.float64)
+  args = (model, inputs, split.camera_to_world, split.intrinsics, 0, 4)
+  kw = dict(steps=2, guidance=1.0, sampler="ddim", masks=masks)
+  plain = cli.relight_views(*args, **kw, change_blur_px=0.0)
+  smoothed = cli.relight_views(*args, **kw)  # the export's default
+  cond = data_lib.color_transferred(inputs, masks, 0) if model.record.get("color_transfer_inputs") else inputs
+  blur = lambda x: ndimage.gaussian_filter(x, sigma, mode="constant")
+  for v in (1, 2, 3):
+    change = plain[v] - cond[v]
+    want = cond[v] + np.stack([blur(change[..., c] * masks[v]) for c in range(3)], -1) / blur(masks[v])[..., None]
+    want = np.clip(np.where(masks[v][..., None] > 0, want, plain[v]), -1, 1)
+    np.testing.assert_allclose(smoothed[v], want, atol=1e-5)
+    assert np.abs(smoothed[v] - plain[v]).max() > 1e-3  # the filter did something
+  record_path = export / cli.EXPORT_FILE
+  record = json.loads(record_path.read_text())
+  record["inference"]["change_blur_px"] = -1.0
+  record_path.write_text(json.dumps(record))
+  with pytest.raises(cli.InputError, match="change_blur_px"):
+    cli.load_model(export)
+  with pytest.raises(SystemExit):
+    cli.main(["relight", "--checkpoint", str(export), "--scene", str(tmp_path / "s"),
+              "--out", str(tmp_path / "o"), "--change-blur-px", "-1"])
