@@ -110,12 +110,13 @@ def low_passed_change(relit, conditioning, masks, sigma):
 
   Why: relighting changes shading, which varies slowly over the image (a gain fitted per 8 x 8
   block of relit_gt beats any global recolouring, docs/relight_train.md), while the VAE
-  decoder's differences between decode(cond + z) and decode(cond) carry pixel-scale speckle
-  that a field fitted to the relit views reproduces.
+  decoder's differences between decode(cond + z) and decode(cond) carry pixel-scale speckle,
+  which costs the held-out SSIM and LPIPS. It also carries one region's change into its
+  neighbours, which is why the shipped model does not use it (docs/relight_train.md).
 
-  relit, conditioning [..., S, S, 3]; masks [..., S, S] coverage in [0, 1]; sigma >= 0 (0: the
+  relit, conditioning [..., H, W, 3]; masks [..., H, W] coverage in [0, 1]; sigma >= 0 (0: the
   relit images unchanged). Pixels blend by their coverage: background pixels keep `relit`.
-  -> [..., S, S, 3] float32.
+  -> [..., H, W, 3] float32.
   """
   relit = jnp.asarray(relit, jnp.float32)
   if not sigma > 0:
