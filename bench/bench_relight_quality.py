@@ -129,6 +129,7 @@ def relight_all(model, scenes, group_size, steps, guidance, sampler,
 
 
 def main(argv=None) -> int:
+  from eval.errors import float_at_least
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--checkpoint", required=True, help="relight export or training run")
   p.add_argument("--heldout", type=Path, default=None, help="held-out dataset (default: render it into OUT/heldout)")
@@ -137,7 +138,7 @@ def main(argv=None) -> int:
   p.add_argument("--steps", type=int, nargs="+", default=None, help="sampler steps (default: the checkpoint's)")
   p.add_argument("--guidance", type=float, nargs="+", default=None, help="CFG scales (default: the checkpoint's)")
   p.add_argument("--sampler", default="ddim", choices=("ddim", "dpmpp2m"))
-  p.add_argument("--change-blur-px", type=float, nargs="+", default=[],
+  p.add_argument("--change-blur-px", type=float_at_least(0), nargs="+", default=[],
                  help="also score N = max with each view's change low-passed by these sigmas (pixels)")
   p.add_argument("--out", type=Path, default=ROOT / "runs" / "bench_relight_quality")
   p.add_argument("--quick", action="store_true", help="N = 1 and 8 only, the default steps only")

@@ -1,6 +1,7 @@
 """One error type for bad input, so every stage reports it the same way; and the
 few helpers every command line uses to turn bad input into one line, no traceback."""
 import argparse
+import math
 import os
 import sys
 
@@ -45,17 +46,29 @@ def run_cli(action) -> int:
   return 2
 
 
-def int_at_least(minimum: int):
-  """argparse type: an int >= minimum (argparse puts the flag's name before our message)."""
+def _number_at_least(convert, noun: str, minimum):
+  """argparse type: convert(text) >= minimum, finite (argparse puts the flag's name before our message)."""
 
-  def parse(text: str) -> int:
+  def parse(text: str):
     try:
-      value = int(text)
+      value = convert(text)
     except ValueError:
-      raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+      raise argparse.ArgumentTypeError(f"not {noun}: {text!r}") from None
+    if not math.isfinite(value):
+      raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
     if value < minimum:
       raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
     return value
 
-  parse.__name__ = f"integer >= {minimum}"
+  parse.__name__ = f"{noun.split()[-1]} >= {minimum}"
   return parse
+
+
+def int_at_least(minimum: int):
+  """argparse type: an int >= minimum."""
+  return _number_at_least(int, "an integer", minimum)
+
+
+def float_at_least(minimum: float):
+  """argparse type: a finite float >= minimum."""
+  return _number_at_least(float, "a number", minimum)

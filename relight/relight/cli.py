@@ -37,7 +37,7 @@ from flax import nnx
 
 from eval import imageio
 from eval.atomic import atomic_dir, atomic_write_text, check_output_dir, check_output_file
-from eval.errors import InputError, int_at_least, run_cli
+from eval.errors import InputError, float_at_least, int_at_least, run_cli
 from eval.scene import load_scene, load_split, save_scene
 from relight import conditioning
 from relight import data as data_lib
@@ -354,17 +354,6 @@ def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=
 # ----------------------------------------------------------------------------- main
 
 
-def _pixels(text: str) -> float:
-  """argparse type: a finite number of pixels >= 0."""
-  try:
-    value = float(text)
-  except ValueError:
-    value = float("nan")
-  if not np.isfinite(value) or value < 0:
-    raise argparse.ArgumentTypeError(f"expected a finite number of pixels >= 0, got {text!r}")
-  return value
-
-
 def _json_object(text: str) -> dict:
   """argparse type: a JSON object (argparse puts the flag's name before our message)."""
   try:
@@ -394,7 +383,7 @@ def main(argv=None) -> int:
   p.add_argument("--guidance", type=float, default=None,
                  help="classifier-free guidance scale (default: the checkpoint's validated setting)")
   p.add_argument("--sampler", default="ddim", choices=("ddim", "dpmpp2m"))
-  p.add_argument("--change-blur-px", type=_pixels, default=None,
+  p.add_argument("--change-blur-px", type=float_at_least(0), default=None,
                  help="sigma (pixels at the model's size) of the low-pass of each relit view's change "
                       "inside its mask; 0: none (default: the checkpoint's)")
   p.add_argument("--seed", type=int, default=0)
@@ -407,7 +396,7 @@ def main(argv=None) -> int:
   e.add_argument("--steps", type=int_at_least(1), default=None,
                  help="validated sampler steps (recorded as the default)")
   e.add_argument("--guidance", type=float, default=None, help="validated guidance scale (recorded as the default)")
-  e.add_argument("--change-blur-px", type=_pixels, default=None,
+  e.add_argument("--change-blur-px", type=float_at_least(0), default=None,
                  help="validated low-pass sigma of the relit views' change (recorded as the default)")
   s = sub.add_parser("size", help="paper-size sizing report (eval_shape + compile for a TPU slice or a CPU mesh)")
   from relight.sizing import CONFIG_NAMES  # noqa: PLC0415  (the size command's presets)

@@ -142,3 +142,17 @@ def test_a_marker_being_written_by_another_process_counts(tmp_path):
     release.set()
     thread.join()
   assert (out / "dataset_config.json").is_file()
+
+
+def test_float_at_least_takes_finite_numbers_at_the_bound_and_above_only():
+  import argparse
+  from eval.errors import float_at_least
+  parse = float_at_least(0)
+  assert parse("0") == 0.0 and parse("2.5") == 2.5
+  for bad in ("-0.1", "nan", "inf", "-inf", "abc", ""):
+    with pytest.raises(argparse.ArgumentTypeError):
+      parse(bad)
+  p = argparse.ArgumentParser()
+  p.add_argument("--sigma", type=parse)
+  with pytest.raises(SystemExit):
+    p.parse_args(["--sigma", "-1"])
