@@ -223,7 +223,7 @@ CASES = [
      ["train.max_noise_fraction"]),
     ("rt-init-from-missing", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{scene}'",
                                  "train.vae_stage = None", "train.init_from = '{user}'", "--out", "{missing}"],
-     "missing", ["{user}", "not a training run"]),
+     "missing", ["{user}", "neither a training run"]),
     ("rt-dataset-one-view", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{oneview}'",
                                 "--out", "{missing}"], "missing", ["{oneview}/scene.json", "at least 2"]),
     ("rt-dataset-width-text", T, ["--gin_configs", TINY_TRAIN, "--gin_bindings", "train.dataset = '{strwidth}'",

@@ -27,7 +27,6 @@ import dataclasses
 import json
 import shutil
 import sys
-import zipfile
 from pathlib import Path
 
 import jax
@@ -41,13 +40,13 @@ from eval.errors import InputError, float_at_least, int_at_least, run_cli
 from eval.scene import load_scene, load_split, save_scene
 from relight import conditioning
 from relight import data as data_lib
+from relight import export as export_lib
 from relight import schedule as schedule_lib
 from relight import train as train_lib
 from relight import unet as unet_lib
 from relight import vae as vae_lib
 
-EXPORT_FILE = "relight_export.json"
-PARAMS_FILE = "params.npz"
+EXPORT_FILE = export_lib.EXPORT_FILE
 RELIGHT_MARKER = "relight_complete.json"  # written last into a relit scene folder
 
 
@@ -57,25 +56,6 @@ RELIGHT_MARKER = "relight_complete.json"  # written last into a relit scene fold
 def _config(cls, d: dict):
   fields = {f.name for f in dataclasses.fields(cls)}
   return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in fields})
-
-
-def _path_key(path) -> str:
-  """'/'-joined path; list indices and their string form (after orbax) read alike."""
-  return "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
-
-
-def _flat(tree) -> dict:
-  return {"/" + _path_key(p): np.asarray(x) for p, x in jax.tree_util.tree_flatten_with_path(tree)[0]}
-
-
-def _unflat(template, flat: dict, where):
-  leaves = []
-  for p, x in jax.tree_util.tree_flatten_with_path(template)[0]:
-    key = "/" + _path_key(p)
-    if key not in flat or flat[key].shape != x.shape:
-      raise InputError(where, f"checkpoint lacks or mis-shapes parameter {key}")
-    leaves.append(jnp.asarray(flat[key], x.dtype))
-  return jax.tree.unflatten(jax.tree.structure(template), leaves)
 
 
 @dataclasses.dataclass
@@ -121,41 +101,18 @@ def export(run, out, *, steps: int | None = None, guidance: float | None = None,
     if change_blur_px is not None:
       inference["change_blur_px"] = _check_change_blur(change_blur_px, "change_blur_px")
     record = dict(record, inference=inference)
-  # float16 on disk halves the export (the CPU model: 29 -> 15 MB); load_model casts back to
-  # the modules' float32, and inference does not see the 1e-3 relative rounding.
-  half = lambda tree: {k: v.astype(np.float16) if v.dtype == np.float32 else v for k, v in _flat(tree).items()}
   with atomic_dir(out, EXPORT_FILE, record, overwrite=overwrite) as tmp:
-    np.savez(tmp / PARAMS_FILE, **{f"unet{k}": v for k, v in half(params["unet"]).items()},
-             **{f"vae{k}": v for k, v in half(params["vae"]).items()})
+    export_lib.write_params(tmp / export_lib.PARAMS_FILE, params)
   return Path(out)
-
-
-def _read_export(checkpoint: Path):
-  """(record, flat params) of an export folder; a damaged file is an InputError naming it."""
-  record_path, params_path = checkpoint / EXPORT_FILE, checkpoint / PARAMS_FILE
-  try:
-    record = json.loads(record_path.read_text())
-  except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-    raise InputError(record_path, f"cannot read the export record ({type(e).__name__}: {e})") from None
-  if not isinstance(record, dict) or not {"unet_config", "vae_config", "image_size"} <= set(record):
-    raise InputError(record_path, "not an export record (needs unet_config, vae_config, image_size)")
-  try:
-    with np.load(params_path) as npz:
-      flat = {k: npz[k] for k in npz.files}
-  except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
-    raise InputError(params_path, f"cannot read the exported parameters ({type(e).__name__}: {e})") from None
-  return record, flat
 
 
 def load_model(checkpoint) -> LoadedModel:
   checkpoint = Path(checkpoint)
-  if (checkpoint / EXPORT_FILE).exists():
-    record, flat = _read_export(checkpoint)
-    params = {"unet": {k[4:]: v for k, v in flat.items() if k.startswith("unet")},
-              "vae": {k[3:]: v for k, v in flat.items() if k.startswith("vae")}}
+  if export_lib.is_export(checkpoint):
+    record, params = export_lib.read(checkpoint)
   elif (checkpoint / "checkpoints").is_dir():
     raw, record = _read_run(checkpoint)
-    params = {"unet": _flat(raw["unet"]), "vae": _flat(raw["vae"])}
+    params = {"unet": export_lib.flat(raw["unet"]), "vae": export_lib.flat(raw["vae"])}
   else:
     raise InputError(checkpoint, f"neither an export ({EXPORT_FILE}) nor a training run (checkpoints/)")
   if record.get("latent_scale") is None:
@@ -170,7 +127,7 @@ def load_model(checkpoint) -> LoadedModel:
   for name, make in (("unet", lambda: unet_lib.MultiviewUNet(unet_cfg, rngs=nnx.Rngs(0))),
                      ("vae", lambda: vae_lib.KLAutoencoder(vae_cfg, rngs=nnx.Rngs(0)))):
     graph, template, rest = nnx.split(nnx.eval_shape(make), nnx.Param, ...)
-    models.append(nnx.merge(graph, _unflat(nnx.to_pure_dict(template), params[name], checkpoint), rest))
+    models.append(nnx.merge(graph, export_lib.unflat(nnx.to_pure_dict(template), params[name], checkpoint), rest))
   return LoadedModel(models[0], models[1], float(record["latent_scale"]), int(record["image_size"]),
                      int(record.get("frames", 8)), record)
 

@@ -49,6 +49,7 @@ from eval.stop import StopFlag
 from relight import checkpoint as ckpt_lib
 from relight import conditioning
 from relight import data as data_lib
+from relight import export as export_lib
 from relight import heldout as heldout_lib
 from relight import losses as losses_lib
 from relight import mesh as mesh_lib
@@ -175,6 +176,11 @@ class StepFns:
   max_noise_fraction: float = 0.0  # scenes trained at t = 1 (losses.diffusion_loss)
   pixel_loss_weight: float = 0.0   # the decoded x0 prediction's image MSE (losses.diffusion_loss)
   pixel_residual: bool = False     # compose relit images in pixels (conditioning.compose)
+  vae_ema_decay: float | None = None  # the VAE's EMA decay (train's vae_ema_decay); None: ema_decay
+
+  @property
+  def vae_decay(self) -> float:
+    return self.ema_decay if self.vae_ema_decay is None else self.vae_ema_decay
 
   def vae_lpips_fn(self):
     """(recon, images) in [-1, 1] -> [B] LPIPS, or None when the term is off."""
@@ -196,7 +202,7 @@ class StepFns:
                           lpips_weight=self.vae_lpips_weight)
 
     (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["vae"]["params"])
-    new = dict(state, vae=apply_update(state["vae"], grads, self.vae_tx, lr, self.ema_decay, state["step"]),
+    new = dict(state, vae=apply_update(state["vae"], grads, self.vae_tx, lr, self.vae_decay, state["step"]),
                step=state["step"] + 1)
     return new, dict(stats, loss=loss, grad_norm=optax.tree.norm(grads))
 
@@ -216,7 +222,7 @@ class StepFns:
     all_grads = dict(jax.tree.map(jnp.zeros_like, vae["params"]), decoder=grads)
     updates, opt = self.vae_tx.update(all_grads, vae["opt"], vae["params"])
     decoder = jax.tree.map(lambda p, u: p - lr * u.astype(p.dtype), vae["params"]["decoder"], updates["decoder"])
-    ema = dict(vae["ema"], decoder=ema_update(vae["ema"]["decoder"], decoder, self.ema_decay, stage_step))
+    ema = dict(vae["ema"], decoder=ema_update(vae["ema"]["decoder"], decoder, self.vae_decay, stage_step))
     new_vae = {"params": dict(vae["params"], decoder=decoder), "opt": opt, "ema": ema}
     return dict(state, vae=new_vae, step=state["step"] + 1), dict(stats, loss=loss, grad_norm=optax.tree.norm(grads))
 
@@ -465,7 +471,7 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
           stop_at_step: int | None = None, decoder_stage=None, color_transfer_inputs: bool = False,
           residual_latents: bool = False, max_noise_fraction: float = 0.0,
           pixel_loss_weight: float = 0.0, pixel_residual: bool = False, init_from=None,
-          heldout=None, heldout_every: int = 0,
+          vae_ema_decay: float | None = None, heldout=None, heldout_every: int = 0,
           heldout_frames: int = 4, heldout_scenes: int = 8, heldout_sampler_steps: int = 1,
           overwrite: bool = False) -> dict:
   """Trains (or resumes) a run in `out`; returns {"step", "stage", "loss", ...}.
@@ -497,10 +503,17 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
     term, the held-out scoring and the CLI (recorded).
   init_from: another run's folder: a new run (no checkpoint of its own yet) starts from that
     run's latest parameters, optimizer state, EMA and latent scale, at step 0 of this run's
-    plan (fine-tuning; give it no VAE stage). Its record names the run and step.
+    plan (fine-tuning; give it no VAE stage). Its record names the run and step. Or an
+    inference export (`python -m relight.cli export`, e.g. relight/checkpoints/cpu64) of the
+    same model configs: its EMA weights, a fresh optimizer state.
   decoder_stage: optional last stage {"steps", "lr", "frames"}: fine-tunes the VAE decoder
     alone on MSE (the encoder and so the denoiser's latents stay as they are), as SD's
     MSE-tuned decoder; it raises the VAE ceiling of the relit images.
+  vae_ema_decay: the EMA decay of the VAE's weights (the VAE and decoder stages), which the
+    denoiser, its pixel term and the export use; None: ema_decay. 0 uses the trained weights
+    themselves: at the end of a decaying learning rate (a cosine VAE stage) an EMA of 0.999
+    still averages the last ~1,000 steps' worse weights (cpu64 at 16 latent channels, after
+    4,000 cosine steps: held-out round trip 26.84 dB with the weights, 25.69 with their EMA).
   heldout: a held-out dataset (manifest.json or scene folders with relit_gt); with
     heldout_every > 0 the EMA model is scored on `heldout_scenes` groups of
     `heldout_frames` views every `heldout_every` denoiser steps and at each stage end
@@ -516,7 +529,7 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
                decoder_stage=decoder_stage, color_transfer_inputs=color_transfer_inputs,
                residual_latents=residual_latents, max_noise_fraction=max_noise_fraction,
                pixel_loss_weight=pixel_loss_weight, pixel_residual=pixel_residual, init_from=init_from,
-               overwrite=overwrite)
+               vae_ema_decay=vae_ema_decay, overwrite=overwrite)
   state, record, start = _resume(run)
   out, mesh = run.out, run.mesh
   stop = StopFlag()
@@ -556,7 +569,7 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
            checkpoint_every, max_to_keep, async_checkpoints, unet_config, vae_config,
            latent_scale_batches, progress, stop_at_step, decoder_stage, color_transfer_inputs,
            residual_latents, max_noise_fraction=0.0, pixel_loss_weight=0.0, pixel_residual=False,
-           init_from=None, overwrite=False, views=1) -> _Run:
+           init_from=None, vae_ema_decay=None, overwrite=False, views=1) -> _Run:
   """Checks the arguments and reads the dataset (before anything is written), then makes
   the run folder, mesh, data iterator, models, initial state, step functions and
   checkpointer. Arguments: train's."""
@@ -583,12 +596,14 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
     raise InputError("train.max_noise_fraction", f"must be in [0, 1], got {max_noise_fraction}")
   if pixel_loss_weight < 0:
     raise InputError("train.pixel_loss_weight", f"must be >= 0, got {pixel_loss_weight}")
+  if vae_ema_decay is not None and not 0.0 <= vae_ema_decay < 1.0:
+    raise InputError("train.vae_ema_decay", f"must be in [0, 1) or None, got {vae_ema_decay}")
   if pixel_residual and not residual_latents:
     raise InputError("train.pixel_residual", "needs train.residual_latents = True")
   if init_from is not None and vae_stage.steps:
     raise InputError("train.init_from", "fine-tunes a trained run: give it no VAE stage (vae_stage steps 0)")
-  if init_from is not None and not (Path(init_from) / "checkpoints").is_dir():
-    raise InputError(init_from, "train.init_from is not a training run (no checkpoints/ folder)")
+  if init_from is not None:
+    _check_init_from(Path(init_from), unet_config, vae_config, image_size)
   paths = dataset if isinstance(dataset, (list, tuple)) else [dataset]
   scene_paths = [p for d in paths for p in data_lib.dataset_scene_paths(d)]  # before writing anything
   data_lib.check_scenes(scene_paths)
@@ -629,7 +644,8 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
                 vae_lpips_weight=float(vae_lpips_weight), vae_lpips_net=vae_lpips_net,
                 vae_lpips_params=lpips_params, denoiser_start=vae_stage.steps,
                 residual_latents=bool(residual_latents), max_noise_fraction=float(max_noise_fraction),
-                pixel_loss_weight=float(pixel_loss_weight), pixel_residual=bool(pixel_residual))
+                pixel_loss_weight=float(pixel_loss_weight), pixel_residual=bool(pixel_residual),
+                vae_ema_decay=None if vae_ema_decay is None else float(vae_ema_decay))
   checkpointer = ckpt_lib.Checkpointer(out / "checkpoints", save_every=checkpoint_every,
                                        max_to_keep=max_to_keep, use_async=async_checkpoints)
   end = plan.total_steps if stop_at_step is None else min(plan.total_steps, stop_at_step)
@@ -660,10 +676,36 @@ def _resume(run: _Run):
   return state, record, start
 
 
+def _check_init_from(source: Path, unet_config, vae_config, image_size: int) -> None:
+  """train.init_from names a training run, or an inference export whose models are the ones
+  this run builds (its weights must fit them); refused before anything is written."""
+  if export_lib.is_export(source):
+    record, _ = export_lib.read(source)
+    want = {"unet_config": _config_dict(unet_config), "vae_config": _config_dict(vae_config),
+            "image_size": image_size}
+    for key, value in json.loads(json.dumps(want)).items():  # as the record stores them (lists)
+      got = record.get(key)
+      if key != "image_size" and isinstance(got, dict):  # fields this version's configs lack are not compared
+        got = {k: v for k, v in got.items() if k in value}
+        value = {k: v for k, v in value.items() if k in record[key]}
+      if got != value:
+        raise InputError(source / export_lib.EXPORT_FILE,
+                         f"train.init_from: the export's {key} is {got}, this run's {value}")
+    if record.get("latent_scale") is None:
+      raise InputError(source / export_lib.EXPORT_FILE, "train.init_from: the export has no latent scale")
+  elif not (source / "checkpoints").is_dir():
+    raise InputError(source, "train.init_from is neither a training run (no checkpoints/ folder) "
+                             f"nor an inference export (no {export_lib.EXPORT_FILE})")
+
+
 def _init_from(run: _Run, record: dict):
-  """(state, record, 0) of a new run that fine-tunes `run.init_from`'s latest checkpoint:
-  its parameters, optimizer state and EMA (laid out on this run's mesh), step 0, and its
-  latent scale (the UNet was trained on latents of that scale)."""
+  """(state, record, 0) of a new run that fine-tunes `run.init_from`: a training run's latest
+  checkpoint (its parameters, optimizer state and EMA) or an inference export (its EMA weights
+  as both parameters and EMA, a fresh optimizer state: an export keeps no Adam moments), laid
+  out on this run's mesh at step 0, with the source's latent scale (the UNet was trained on
+  latents of that scale)."""
+  if export_lib.is_export(run.init_from):
+    return _init_from_export(run, record)
   source = ckpt_lib.Checkpointer(run.init_from / "checkpoints", save_every=1, use_async=False)
   try:
     step = source.latest_step()
@@ -678,6 +720,18 @@ def _init_from(run: _Run, record: dict):
   run.record_fields["init_from_step"] = int(step)
   _log(f"fine-tuning {run.init_from} from its step {step} (latent scale {source_record['latent_scale']:.4f})")
   return state, dict(record, latent_scale=source_record["latent_scale"]), 0
+
+
+def _init_from_export(run: _Run, record: dict):
+  source_record, flat = export_lib.read(run.init_from)
+  where = run.init_from / export_lib.PARAMS_FILE
+  state = {"step": jnp.zeros((), jnp.int32)}
+  for name, tx in (("unet", run.fns.unet_tx), ("vae", run.fns.vae_tx)):
+    template = jax.device_get(run.state[name]["params"])
+    state[name] = init_part(export_lib.unflat(template, flat[name], where), tx)
+  _log(f"fine-tuning the export {run.init_from} (latent scale {source_record['latent_scale']:.4f}; "
+       "a fresh optimizer state)")
+  return jax.device_put(state, run.shardings), dict(record, latent_scale=source_record["latent_scale"]), 0
 
 
 def _stage_loop(run: _Run, state, record, start: int, stop: StopFlag, log: LossLog, scorer):

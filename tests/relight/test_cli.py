@@ -8,6 +8,7 @@ from eval.importers import import_nerf_synthetic
 from eval.scene import load_scene, load_split
 from eval.toy_scene import write_toy_scene
 from relight import cli
+from relight import export as export_lib
 from nerf_synthetic_folder import write_nerf_synthetic
 
 # The module exports the trainer tests' shared run (conftest.tiny_run): it carries their xdist
@@ -116,10 +117,10 @@ def test_export_keys_match_list_indices_after_orbax():
   # nnx.List params have int keys; orbax restores them as strings: both must match.
   template = {"down": {0: {"w": np.zeros(2, np.float32)}, 1: {"w": np.zeros(3, np.float32)}}}
   restored = {"down": {"0": {"w": np.ones(2, np.float32)}, "1": {"w": np.full(3, 2.0, np.float32)}}}
-  tree = cli._unflat(template, cli._flat(restored), "ckpt")
+  tree = export_lib.unflat(template, export_lib.flat(restored), "ckpt")
   np.testing.assert_array_equal(tree["down"][1]["w"], [2.0, 2.0, 2.0])
   with pytest.raises(Exception, match="lacks or mis-shapes"):
-    cli._unflat({"down": {0: {"w": np.zeros(5)}}}, cli._flat(restored), "ckpt")
+    export_lib.unflat({"down": {0: {"w": np.zeros(5)}}}, export_lib.flat(restored), "ckpt")
 
 
 def test_change_blur_is_recorded_applied_to_the_change_and_validated(tiny_run, tmp_path):

@@ -151,6 +151,42 @@ def test_init_from_starts_a_new_run_at_another_runs_weights(dataset, one_device_
     train.train(tmp_path / "ft2", dataset=dataset, num_devices=1, init_from=source, **RUN)
 
 
+def test_init_from_an_export_starts_at_its_weights_and_refuses_other_models(dataset, one_device_run, tmp_path):
+  """init_from an inference export (relight.cli export: float16 EMA weights): the new run's
+  parameters and EMA are the file's weights in float32 (at learning rate 0 they stay so), its
+  latent scale the export's; an export of other model configs is refused before the run
+  folder is written."""
+  import dataclasses
+  import json
+  from relight import cli
+  from relight import export as export_lib
+  source, result = one_device_run
+  exported = cli.export(source, tmp_path / "export")
+  record = json.loads((exported / export_lib.EXPORT_FILE).read_text())
+  with np.load(exported / export_lib.PARAMS_FILE) as npz:  # the file itself is the reference
+    on_disk = {k: npz[k].astype(np.float32) for k in npz.files}
+  run = dict(RUN, vae_stage={"steps": 0, "lr": 0.0, "frames": 1}, stages=[{"frames": 2, "steps": 2, "lr": 0.0}])
+  out = tmp_path / "ft"
+  got = train.train(out, dataset=dataset, num_devices=1, init_from=exported, residual_latents=True, **run)
+  got_state, got_record = relight_tiny.final_params(out, like=got["state"])
+  assert got["step"] == 2 and got_record["latent_scale"] == record["latent_scale"]
+  assert got_record["init_from"] == str(exported.absolute())
+  for name in ("unet", "vae"):
+    for part in ("params", "ema"):
+      flat = export_lib.flat(got_state[name][part])
+      assert set(flat) == {k[len(name):] for k in on_disk if k.startswith(name + "/")}
+      for key, value in flat.items():  # the EMA's update d x + (1 - d) x rounds in the last bit
+        np.testing.assert_allclose(value, on_disk[name + key], rtol=0 if part == "params" else 1e-6,
+                                   atol=0, err_msg=f"{name} {part} {key}")
+  other = dataclasses.replace(RUN["unet_config"], channels=(32,))
+  with pytest.raises(train.InputError, match="unet_config"):
+    train.train(tmp_path / "ft_other", dataset=dataset, num_devices=1, init_from=exported,
+                **dict(run, unet_config=other))
+  assert not (tmp_path / "ft_other").exists()
+  with pytest.raises(train.InputError, match="neither a training run"):
+    train.train(tmp_path / "ft_none", dataset=dataset, num_devices=1, init_from=tmp_path, **run)
+
+
 def test_denoiser_step_trains_guidance_by_masking_the_reference(dataset, one_device_run):
   # CFG training: a scene whose reference is dropped sees nothing of the reference view
   # (the UNet masks its keys), so the step's loss and update, carried by the other views,

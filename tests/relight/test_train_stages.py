@@ -52,6 +52,31 @@ def test_decoder_stage_changes_the_decoder_alone(setup):
   np.testing.assert_allclose(jax.tree.leaves(new["vae"]["ema"]["decoder"])[0], 0.1 * p0 + 0.9 * p1, rtol=1e-5, atol=1e-7)
 
 
+def test_vae_ema_decay_zero_keeps_the_vae_weights_themselves(setup, tmp_path):
+  """train.vae_ema_decay: 0 makes the VAE's EMA (what the denoiser and the export use) its
+  weights, in the VAE and the decoder stage; the default is the warm-up EMA (at step 50 of
+  decay 0.999: min(0.999, 51 / 60) = 0.85), which the UNet keeps either way."""
+  import dataclasses
+  fns, state, batch = setup
+  lr = jnp.float32(1e-2)
+  for decay in (None, 0.0):
+    f = dataclasses.replace(fns, vae_ema_decay=decay)
+    vae_new, _ = relight_tiny.jit_step(f.vae_step)(state, batch, jax.random.key(0), lr)
+    dec_new, _ = relight_tiny.jit_step(f.decoder_step)(state, batch, jax.random.key(0), lr, jnp.int32(5))
+    for new, part, d in ((vae_new, None, 51 / 60), (dec_new, "decoder", 6 / 15)):
+      pick = (lambda t: t) if part is None else (lambda t: t[part])
+      ema, params, before = (jax.tree.leaves(pick(x)) for x in
+                             (new["vae"]["ema"], new["vae"]["params"], state["vae"]["ema"]))
+      for e, p, b in zip(ema, params, before):
+        if decay == 0.0:
+          np.testing.assert_array_equal(e, p)
+        else:
+          np.testing.assert_allclose(e, d * b + (1 - d) * p, rtol=1e-5, atol=1e-7)
+      assert not _leaves_equal(params, before)  # the step trained them
+  with pytest.raises(train.InputError, match="vae_ema_decay"):
+    train.train(tmp_path / "run", dataset=tmp_path, stages=[], vae_ema_decay=1.0)
+
+
 def test_unet_ema_warms_up_from_the_first_denoiser_step(setup):
   fns, state, batch = setup
   new, _ = relight_tiny.jit_step(fns.denoiser_step)(state, batch, jax.random.key(1), jnp.float32(1e-2), jnp.float32(1.0))
