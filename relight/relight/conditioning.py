@@ -75,7 +75,7 @@ def compose(vae, z, cond_latents, inputs, latent_scale, *, residual, pixel_resid
   residual: z is relit - cond latents. pixel_residual: the inputs plus the change the
   sample makes in pixels, inputs + decode(cond + z) - decode(cond): the VAE's round-trip
   error on what relighting leaves alone (texture, edges; about 24 dB on matte objects at
-  16x16x8 latents) cancels, and a sample of zeros returns the inputs exactly.
+  the previous model's 16x16x8 latents) cancels, and a sample of zeros returns the inputs exactly.
   """
   if not residual:
     return jnp.clip(decode(vae, z, latent_scale), -1.0, 1.0)

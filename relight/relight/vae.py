@@ -1,8 +1,8 @@
 """KL autoencoder (Stable Diffusion style): 8 latent channels, downsampling 2^(levels - 1).
 
-encode(x [B, H, W, 3] in [-1, 1]) -> (mean, logvar) [B, H/f, W/f, 8], f = `downsampling`
+encode(x [B, H, W, 3] in [-1, 1]) -> (mean, logvar) [B, H/f, W/f, latent_channels], f = `downsampling`
 (SD and the paper: 4 levels, f = 8, 512 -> 64x64x8; the CPU-scale model: 3 levels, f = 4,
-64 -> 16x16x8); decode(z) -> [B, H, W, 3]. The diffusion model works on
+64 -> 16x16x16); decode(z) -> [B, H, W, 3]. The diffusion model works on
 `latent_scale * z`, with latent_scale = 1 / std(z) measured on data by
 `measure_latent_scale` and saved with the checkpoint by the trainer.
 """

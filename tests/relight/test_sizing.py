@@ -140,7 +140,7 @@ def test_paper_sizing_reads_the_paper_gin():
 
 def test_cpu64_sizing_reads_the_shipped_models_gin():
   """`config="cpu64"` is the shipped CPU model as trained (relight/checkpoints/cpu64/command.txt:
-  64 px images, a downsampling-4 VAE, 16 x 16 x 8 latents, N = 8 in its last stage, f32)."""
+  64 px images, a downsampling-4 VAE, 16 x 16 x 16 latents, N = 8 in its last stage, f32)."""
   _, _, facts, _ = sizing.unet_train_step(config="cpu64", per_device_batch=4)
   assert (facts["image_size"], facts["frames"], facts["latent_hw"]) == (64, 8, [16, 16])
   assert facts["compute_dtype"] == "float32" and facts["global_batch_scenes"] == 4 * facts["devices"]
