@@ -53,11 +53,6 @@ RELIGHT_MARKER = "relight_complete.json"  # written last into a relit scene fold
 # ----------------------------------------------------------------------------- checkpoints
 
 
-def _config(cls, d: dict):
-  fields = {f.name for f in dataclasses.fields(cls)}
-  return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in fields})
-
-
 @dataclasses.dataclass
 class LoadedModel:
   unet: nnx.Module
@@ -118,11 +113,7 @@ def load_model(checkpoint) -> LoadedModel:
   if record.get("latent_scale") is None:
     raise InputError(checkpoint, "checkpoint has no latent scale (VAE stage only)")
   _check_change_blur((record.get("inference") or {}).get("change_blur_px", 0.0), checkpoint)
-  try:
-    unet_cfg = _config(unet_lib.UNetConfig, record["unet_config"])
-    vae_cfg = _config(vae_lib.VAEConfig, record["vae_config"])
-  except (KeyError, TypeError, ValueError, AttributeError) as e:
-    raise InputError(checkpoint / EXPORT_FILE, f"bad model config in the record ({type(e).__name__}: {e})") from None
+  unet_cfg, vae_cfg = export_lib.model_configs(record, checkpoint / EXPORT_FILE)
   models = []
   for name, make in (("unet", lambda: unet_lib.MultiviewUNet(unet_cfg, rngs=nnx.Rngs(0))),
                      ("vae", lambda: vae_lib.KLAutoencoder(vae_cfg, rngs=nnx.Rngs(0)))):

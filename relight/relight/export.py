@@ -8,6 +8,7 @@ float16 on disk. `relight.cli` writes and serves exports; `relight.train` fine-t
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import zipfile
 from pathlib import Path
@@ -17,6 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from eval.errors import InputError
+from relight import unet as unet_lib
+from relight import vae as vae_lib
 
 EXPORT_FILE = "relight_export.json"
 PARAMS_FILE = "params.npz"
@@ -43,6 +46,21 @@ def unflat(template, flat_params: dict, where):
       raise InputError(where, f"checkpoint lacks or mis-shapes parameter {key}")
     leaves.append(jnp.asarray(flat_params[key], x.dtype))
   return jax.tree.unflatten(jax.tree.structure(template), leaves)
+
+
+def _config(cls, d: dict):
+  fields = {f.name for f in dataclasses.fields(cls)}
+  return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in fields})
+
+
+def model_configs(record: dict, where) -> tuple:
+  """(UNetConfig, VAEConfig) a record describes (an export's, or a training run's): fields this
+  version lacks are ignored, fields the record lacks take their defaults; a bad entry is an
+  InputError naming `where`."""
+  try:
+    return _config(unet_lib.UNetConfig, record["unet_config"]), _config(vae_lib.VAEConfig, record["vae_config"])
+  except (KeyError, TypeError, ValueError, AttributeError) as e:
+    raise InputError(where, f"bad model config in the record ({type(e).__name__}: {e})") from None
 
 
 def is_export(folder) -> bool:

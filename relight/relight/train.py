@@ -680,19 +680,17 @@ def _check_init_from(source: Path, unet_config, vae_config, image_size: int) -> 
   """train.init_from names a training run, or an inference export whose models are the ones
   this run builds (its weights must fit them); refused before anything is written."""
   if export_lib.is_export(source):
-    record, _ = export_lib.read(source)
-    want = {"unet_config": _config_dict(unet_config), "vae_config": _config_dict(vae_config),
-            "image_size": image_size}
-    for key, value in json.loads(json.dumps(want)).items():  # as the record stores them (lists)
-      got = record.get(key)
-      if key != "image_size" and isinstance(got, dict):  # fields this version's configs lack are not compared
-        got = {k: v for k, v in got.items() if k in value}
-        value = {k: v for k, v in value.items() if k in record[key]}
-      if got != value:
-        raise InputError(source / export_lib.EXPORT_FILE,
-                         f"train.init_from: the export's {key} is {got}, this run's {value}")
+    record, _ = export_lib.read(source)  # both files, so a damaged one is refused before any write
+    where = source / export_lib.EXPORT_FILE
+    # The models the export's record describes, read as relight.cli.load_model reads them.
+    theirs = dict(zip(("unet_config", "vae_config"), export_lib.model_configs(record, where)),
+                  image_size=record["image_size"])
+    ours = {"unet_config": unet_config, "vae_config": vae_config, "image_size": image_size}
+    for key, value in ours.items():
+      if theirs[key] != value:
+        raise InputError(where, f"train.init_from: the export's {key} is {theirs[key]}, this run's {value}")
     if record.get("latent_scale") is None:
-      raise InputError(source / export_lib.EXPORT_FILE, "train.init_from: the export has no latent scale")
+      raise InputError(where, "train.init_from: the export has no latent scale")
   elif not (source / "checkpoints").is_dir():
     raise InputError(source, "train.init_from is neither a training run (no checkpoints/ folder) "
                              f"nor an inference export (no {export_lib.EXPORT_FILE})")
@@ -727,8 +725,7 @@ def _init_from_export(run: _Run, record: dict):
   where = run.init_from / export_lib.PARAMS_FILE
   state = {"step": jnp.zeros((), jnp.int32)}
   for name, tx in (("unet", run.fns.unet_tx), ("vae", run.fns.vae_tx)):
-    template = jax.device_get(run.state[name]["params"])
-    state[name] = init_part(export_lib.unflat(template, flat[name], where), tx)
+    state[name] = init_part(export_lib.unflat(run.state[name]["params"], flat[name], where), tx)
   _log(f"fine-tuning the export {run.init_from} (latent scale {source_record['latent_scale']:.4f}; "
        "a fresh optimizer state)")
   return jax.device_put(state, run.shardings), dict(record, latent_scale=source_record["latent_scale"]), 0
