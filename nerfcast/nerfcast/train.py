@@ -351,16 +351,22 @@ class Trainer:
     config_path = run_dir / "config_all.gin"
     if not config_path.exists():
       raise InputError(config_path, "not a nerfcast run folder (no saved gin config)")
-    parse_gin([config_path])
     try:
       info = json.loads((run_dir / RUN_INFO).read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
       raise InputError(run_dir / RUN_INFO, f"cannot read the run's info ({e})") from None
-    train_config = TrainConfig()
-    if num_devices is not None:
-      train_config = dataclasses.replace(train_config, num_devices=num_devices)
-    data_config = dataclasses.replace(data_lib.DataConfig(), image_set=info.get("image_set"))
-    trainer = cls(scene_dir, run_dir=run_dir, train_config=train_config, data_config=data_config)
+    # The run's bindings are read into the configs and then cleared: a caller in the same
+    # process (a sweep's evaluation, a report) would otherwise build its own NerfCastConfig()
+    # with this run's values as defaults.
+    parse_gin([config_path])
+    try:
+      train_config = TrainConfig()
+      if num_devices is not None:
+        train_config = dataclasses.replace(train_config, num_devices=num_devices)
+      data_config = dataclasses.replace(data_lib.DataConfig(), image_set=info.get("image_set"))
+      trainer = cls(scene_dir, run_dir=run_dir, train_config=train_config, data_config=data_config)
+    finally:
+      gin.clear_config()
     if not trainer.restore(step):
       raise InputError(run_dir / "checkpoints", "run has no checkpoint")
     trainer.data.save_hull_cache()

@@ -2,6 +2,7 @@
 import json
 from pathlib import Path
 
+import gin
 import numpy as np
 import pytest
 
@@ -66,6 +67,9 @@ def test_render_cli_writes_views_maps_and_video(trained, tmp_path, monkeypatch):
 def test_chunk_size_does_not_change_the_rendering(trained):
   scene_dir, run = trained
   trainer = train_lib.Trainer.from_run(run, scene_dir, num_devices=2)
+  # The run's bindings built its configs and were cleared: this process's next NerfCastConfig()
+  # gets the code's defaults, not the run's (test_model.py's tiny configs once got the run's).
+  assert gin.config_str() == "" and trainer.model_config.grid_levels == 4
   fn = render_views.make_render_chunk(trainer.model_graphdef, trainer.mesh)
   rays = {k: v[0] for k, v in trainer.data.test.rays.items()}
   small = render_views.render_rays(fn, trainer.model_state, rays, trainer.mesh, chunk=50)  # ragged last chunk
