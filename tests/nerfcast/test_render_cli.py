@@ -77,7 +77,6 @@ def test_chunk_size_does_not_change_the_rendering(trained):
   for k in whole:
     # Different chunk shapes compile to different reduction orders: float tolerance, not bitwise.
     np.testing.assert_allclose(small[k], whole[k], rtol=1e-4, atol=1e-4)
-  train_lib.parse_gin([], [])
 
 
 def test_turntable_cameras_orbit_the_bounds_centre(trained):
@@ -125,7 +124,6 @@ def test_resume_with_another_model_config_is_refused_and_touches_nothing(trained
   assert _files(run) == before  # config.gin, config_all.gin, run_info.json and checkpoints as they were
   # ... and the run still renders.
   assert train_lib.Trainer.from_run(run, scene_dir, num_devices=2).step == 30
-  train_lib.parse_gin([], [])
 
 
 def test_render_of_a_step_without_checkpoint_names_the_saved_steps(trained, tmp_path, capsys):
@@ -136,7 +134,6 @@ def test_render_of_a_step_without_checkpoint_names_the_saved_steps(trained, tmp_
   assert rc == 2 and "Traceback" not in err
   assert f"{run / 'checkpoints'}: no checkpoint of step 999 (saved steps: [30])" in err
   assert not (tmp_path / "out").exists()
-  train_lib.parse_gin([], [])
 
 
 def test_render_into_a_folder_of_other_files_is_refused(trained, tmp_path, capsys):
@@ -151,4 +148,3 @@ def test_render_into_a_folder_of_other_files_is_refused(trained, tmp_path, capsy
   assert render_cli.main(["--run", str(run), "--scene", str(scene_dir), "--out", str(out), "--turntable_frames", "0",
                           "--num_devices", "2", "--overwrite"]) == 0
   assert not (out / "notes.txt").exists() and (out / "render_info.json").exists()
-  train_lib.parse_gin([], [])

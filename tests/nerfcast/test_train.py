@@ -166,7 +166,6 @@ def test_bad_gin_bindings_give_a_clear_error(toy, tmp_path, capsys):
   err = capsys.readouterr().err
   assert "batch_sise" in err and "error:" in err
   assert not (tmp_path / "run" / "checkpoints").exists()  # nothing half-started
-  train_lib.parse_gin([], [])
 
 
 def test_bad_scene_gives_input_error(tmp_path, capsys):
@@ -307,4 +306,3 @@ def test_run_writes_config_metrics_and_plot(toy, tmp_path):
   assert not any("cast_reflections" in s for s in info["skips"])
   assert any("bounded_box" in s for s in info["skips"])       # and has masks
   assert _finished_steps(run) == [3, 6]
-  train_lib.parse_gin([], [])
