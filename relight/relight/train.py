@@ -458,6 +458,7 @@ class _Run:
   end: int  # the last global step this call trains (plan end or stop_at_step)
   record_fields: dict  # the record's entries fixed for the run (configs, options)
   init_from: Path | None = None  # the run a new run fine-tunes (train's init_from)
+  init_from_models: tuple = ("unet", "vae")  # which of its models (train's init_from_models)
 
 
 @gin.configurable(denylist=["out", "overwrite"])
@@ -471,8 +472,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
           stop_at_step: int | None = None, decoder_stage=None, color_transfer_inputs: bool = False,
           residual_latents: bool = False, max_noise_fraction: float = 0.0,
           pixel_loss_weight: float = 0.0, pixel_residual: bool = False, init_from=None,
-          vae_ema_decay: float | None = None, heldout=None, heldout_every: int = 0,
-          heldout_frames: int = 4, heldout_scenes: int = 8, heldout_sampler_steps: int = 1,
+          init_from_models=("unet", "vae"), vae_ema_decay: float | None = None, heldout=None,
+          heldout_every: int = 0, heldout_frames: int = 4, heldout_scenes: int = 8, heldout_sampler_steps: int = 1,
           overwrite: bool = False) -> dict:
   """Trains (or resumes) a run in `out`; returns {"step", "stage", "loss", ...}.
 
@@ -506,6 +507,9 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
     plan (fine-tuning; give it no VAE stage). Its record names the run and step. Or an
     inference export (`python -m relight.cli export`, e.g. relight/checkpoints/cpu64) of the
     same model configs: its EMA weights, a fresh optimizer state.
+  init_from_models: which of an export's models init_from takes, ("unet", "vae") or ("vae",):
+    with ("vae",) the UNet starts from its random init and may have other configs than the
+    export's (a new denoiser on a trained VAE and its latent scale: no VAE stage to pay again).
   decoder_stage: optional last stage {"steps", "lr", "frames"}: fine-tunes the VAE decoder
     alone on MSE (the encoder and so the denoiser's latents stay as they are), as SD's
     MSE-tuned decoder; it raises the VAE ceiling of the relit images.
@@ -529,7 +533,7 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
                decoder_stage=decoder_stage, color_transfer_inputs=color_transfer_inputs,
                residual_latents=residual_latents, max_noise_fraction=max_noise_fraction,
                pixel_loss_weight=pixel_loss_weight, pixel_residual=pixel_residual, init_from=init_from,
-               vae_ema_decay=vae_ema_decay, overwrite=overwrite)
+               init_from_models=init_from_models, vae_ema_decay=vae_ema_decay, overwrite=overwrite)
   state, record, start = _resume(run)
   out, mesh = run.out, run.mesh
   stop = StopFlag()
@@ -569,7 +573,8 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
            checkpoint_every, max_to_keep, async_checkpoints, unet_config, vae_config,
            latent_scale_batches, progress, stop_at_step, decoder_stage, color_transfer_inputs,
            residual_latents, max_noise_fraction=0.0, pixel_loss_weight=0.0, pixel_residual=False,
-           init_from=None, vae_ema_decay=None, overwrite=False, views=1) -> _Run:
+           init_from=None, init_from_models=("unet", "vae"), vae_ema_decay=None, overwrite=False,
+           views=1) -> _Run:
   """Checks the arguments and reads the dataset (before anything is written), then makes
   the run folder, mesh, data iterator, models, initial state, step functions and
   checkpointer. Arguments: train's."""
@@ -602,8 +607,11 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
     raise InputError("train.pixel_residual", "needs train.residual_latents = True")
   if init_from is not None and vae_stage.steps:
     raise InputError("train.init_from", "fine-tunes a trained run: give it no VAE stage (vae_stage steps 0)")
+  init_from_models = tuple(init_from_models)
+  if init_from_models not in (("unet", "vae"), ("vae",)):
+    raise InputError("train.init_from_models", f"must be ('unet', 'vae') or ('vae',), got {init_from_models}")
   if init_from is not None:
-    _check_init_from(Path(init_from), unet_config, vae_config, image_size)
+    _check_init_from(Path(init_from), unet_config, vae_config, image_size, init_from_models)
   paths = dataset if isinstance(dataset, (list, tuple)) else [dataset]
   scene_paths = [p for d in paths for p in data_lib.dataset_scene_paths(d)]  # before writing anything
   data_lib.check_scenes(scene_paths)
@@ -654,9 +662,10 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
                    "residual_latents": bool(residual_latents), "pixel_residual": bool(pixel_residual)}
   if init_from is not None:
     record_fields["init_from"] = str(Path(init_from).absolute())
+    record_fields["init_from_models"] = list(init_from_models)
   return _Run(out, plan, decoder_k, mesh, iterator, fns, state, mesh_lib.state_shardings(mesh, state),
               checkpointer, seed, batch_size, latent_scale_batches, progress, end, record_fields,
-              None if init_from is None else Path(init_from))
+              None if init_from is None else Path(init_from), init_from_models)
 
 
 def _resume(run: _Run):
@@ -676,9 +685,11 @@ def _resume(run: _Run):
   return state, record, start
 
 
-def _check_init_from(source: Path, unet_config, vae_config, image_size: int) -> None:
-  """train.init_from names a training run, or an inference export whose models are the ones
-  this run builds (its weights must fit them); refused before anything is written."""
+def _check_init_from(source: Path, unet_config, vae_config, image_size: int,
+                     models=("unet", "vae")) -> None:
+  """train.init_from names a training run, or an inference export whose models (those of
+  `models` it lends) are the ones this run builds (its weights must fit them); refused before
+  anything is written."""
   if export_lib.is_export(source):
     record, _ = export_lib.read(source)  # both files, so a damaged one is refused before any write
     where = source / export_lib.EXPORT_FILE
@@ -686,6 +697,8 @@ def _check_init_from(source: Path, unet_config, vae_config, image_size: int) -> 
     theirs = dict(zip(("unet_config", "vae_config"), export_lib.model_configs(record, where)),
                   image_size=record["image_size"])
     ours = {"unet_config": unet_config, "vae_config": vae_config, "image_size": image_size}
+    if "unet" not in models:  # a new UNet on the export's VAE: its configs are this run's own
+      del ours["unet_config"]
     for key, value in ours.items():
       if theirs[key] != value:
         raise InputError(where, f"train.init_from: the export's {key} is {theirs[key]}, this run's {value}")
@@ -694,6 +707,9 @@ def _check_init_from(source: Path, unet_config, vae_config, image_size: int) -> 
   elif not (source / "checkpoints").is_dir():
     raise InputError(source, "train.init_from is neither a training run (no checkpoints/ folder) "
                              f"nor an inference export (no {export_lib.EXPORT_FILE})")
+  elif tuple(models) != ("unet", "vae"):
+    raise InputError(source, f"train.init_from_models = {tuple(models)} takes its models from an "
+                             "inference export; export the run first (python -m relight.cli export)")
 
 
 def _init_from(run: _Run, record: dict):
@@ -725,9 +741,12 @@ def _init_from_export(run: _Run, record: dict):
   where = run.init_from / export_lib.PARAMS_FILE
   state = {"step": jnp.zeros((), jnp.int32)}
   for name, tx in (("unet", run.fns.unet_tx), ("vae", run.fns.vae_tx)):
-    state[name] = init_part(export_lib.unflat(run.state[name]["params"], flat[name], where), tx)
-  _log(f"fine-tuning the export {run.init_from} (latent scale {source_record['latent_scale']:.4f}; "
-       "a fresh optimizer state)")
+    if name in run.init_from_models:
+      state[name] = init_part(export_lib.unflat(run.state[name]["params"], flat[name], where), tx)
+    else:  # this run's own initial values (the seed's random init, a fresh optimizer state)
+      state[name] = run.state[name]
+  _log(f"fine-tuning the export {run.init_from}'s {' and '.join(run.init_from_models)} (latent scale "
+       f"{source_record['latent_scale']:.4f}; a fresh optimizer state)")
   return jax.device_put(state, run.shardings), dict(record, latent_scale=source_record["latent_scale"]), 0
 
 

@@ -185,6 +185,25 @@ def test_init_from_an_export_starts_at_its_weights_and_refuses_other_models(data
   assert not (tmp_path / "ft_other").exists()
   with pytest.raises(train.InputError, match="neither a training run"):
     train.train(tmp_path / "ft_none", dataset=dataset, num_devices=1, init_from=tmp_path, **run)
+  # Only the export's VAE (init_from_models): a UNet of other widths starts from its own seed's
+  # init, the one a run without init_from builds (train.build_models), the VAE from the file.
+  # No step is run (stop_at_step 0): the run's state is the one it starts from.
+  got = train.train(tmp_path / "ft_vae", dataset=dataset, num_devices=1, init_from=exported,
+                    init_from_models=("vae",), stop_at_step=0, **dict(run, unet_config=other))
+  assert got["step"] == 0 and got["latent_scale"] == record["latent_scale"]
+  for part in ("params", "ema"):
+    for key, value in export_lib.flat(got["state"]["vae"][part]).items():
+      np.testing.assert_array_equal(value, on_disk["vae" + key], err_msg=f"vae {part} {key}")
+  fresh_unet, _ = train.build_models(other, RUN["vae_config"], RUN["seed"])
+  fresh = export_lib.flat(train.split_params(fresh_unet)[1])
+  got_unet = export_lib.flat(got["state"]["unet"]["params"])
+  assert set(got_unet) == set(fresh)
+  for key, value in got_unet.items():
+    np.testing.assert_array_equal(value, fresh[key], err_msg=key)
+  with pytest.raises(train.InputError, match="export the run first"):
+    train.train(tmp_path / "ft_run", dataset=dataset, num_devices=1, init_from=source,
+                init_from_models=("vae",), **run)
+  assert not (tmp_path / "ft_run").exists()
 
 
 def test_denoiser_step_trains_guidance_by_masking_the_reference(dataset, one_device_run):
