@@ -63,6 +63,11 @@ class UNetConfig:
   attention_impl: str | None = None  # None: chosen by backend
   attention_block: int = 256
   remat: bool = False             # recompute each block's activations in the backward pass
+  # Every view's time embedding also gets a code of the reference view's conditioning latents
+  # pooled to pose_grid x pose_grid (how the reference is lit, where): the reference then reaches
+  # every convolution of every view, not only through the 3D attention. Zero where the
+  # reference is dropped (guidance), so masking still removes all of the reference.
+  reference_embedding: bool = False
 
   def __post_init__(self):
     if len(self.channels) != len(self.attention_levels):
@@ -249,6 +254,9 @@ class MultiviewUNet(nnx.Module):
     self.time_mlp1 = nnx.Linear(cfg.channels[0], temb_dim, rngs=rngs)
     self.time_mlp2 = nnx.Linear(temb_dim, temb_dim, rngs=rngs)
     self.pose_encoder = PoseEncoder(cfg, rngs=rngs)
+    if cfg.reference_embedding:
+      self.reference_mlp1 = nnx.Linear(cfg.pose_grid ** 2 * cfg.latent_channels, temb_dim, rngs=rngs)
+      self.reference_mlp2 = nnx.Linear(temb_dim, temb_dim, rngs=rngs)
     self.conv_in = nnx.Conv(cfg.in_channels, cfg.channels[0], (3, 3), rngs=rngs)
     res = lambda a, b: ResBlock(a, b, temb_dim, cfg.norm_groups, rngs=rngs)
     xf = lambda c: SpatialTransformer(c, cfg, rngs=rngs)
@@ -319,6 +327,8 @@ class MultiviewUNet(nnx.Module):
       drop = jnp.asarray(drop_reference, bool).reshape(b) & is_ref.any(axis=1)
     temb = timestep_embedding(t, cfg.channels[0])
     temb = self.time_mlp2(nnx.silu(self.time_mlp1(temb.astype(dtype))))
+    if cfg.reference_embedding:
+      temb = temb + self._reference_code(cond, ref_map, drop if drop_reference is not None else None, dtype)
     temb = jnp.repeat(temb, n, axis=0)  # [B*N, temb]
     context = self.pose_encoder(fold(raymaps).astype(dtype))
 
@@ -353,6 +363,17 @@ class MultiviewUNet(nnx.Module):
       x = apply(layer, x)
     x = self.conv_out(nnx.silu(self.norm_out(x)))
     return x.astype(jnp.float32).reshape(b, n, h, w, cfg.latent_channels)
+
+
+  def _reference_code(self, cond, ref_map, drop, dtype):
+    """[B, temb] code of each scene's reference conditioning latents (cond [B, N, h, w, C]),
+    zero for scenes in `drop` ([B] bool or None) and without a reference."""
+    is_ref = raymap_lib.reference_views(ref_map)  # [B, N]
+    ref_latents = jnp.einsum("bn,bnhwc->bhwc", is_ref.astype(cond.dtype), cond)
+    pooled = raymap_lib.pose_tokens(ref_latents, self.config.pose_grid).reshape(cond.shape[0], -1)
+    code = self.reference_mlp2(nnx.silu(self.reference_mlp1(pooled.astype(dtype))))
+    keep = is_ref.any(axis=1) if drop is None else is_ref.any(axis=1) & ~drop
+    return jnp.where(keep[:, None], code, jnp.zeros_like(code))
 
 
 def host_init(constructor, seed=0):

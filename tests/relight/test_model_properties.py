@@ -1,7 +1,8 @@
 """Properties of the multiview UNet and of its camera inputs.
 
 One tiny UNet and one compiled forward (B=2, N=4, 8x8 latents, attention in
-blocks of 64 tokens) are shared by all UNet tests.
+blocks of 64 tokens) are shared by all UNet tests, once without and once with
+UNetConfig.reference_embedding.
 """
 import jax
 import jax.numpy as jnp
@@ -17,10 +18,12 @@ from relight.unet import MultiviewUNet, UNetConfig, host_init
 B, N, H, W, C = 2, 4, 8, 8, 8
 
 
-@pytest.fixture(scope="module")
-def model():
+# reference_embedding: the reference's pooled latents also reach every view's time embedding;
+# every property below (guidance's masking above all) must hold with it too.
+@pytest.fixture(scope="module", params=[False, True], ids=["attention-only", "reference-embedding"])
+def model(request):
   cfg = UNetConfig(channels=(32, 64), attention_levels=(True, True), num_res_blocks=1,
-                   attention_block=64)
+                   attention_block=64, reference_embedding=request.param)
   unet = host_init(lambda: MultiviewUNet(cfg, rngs=nnx.Rngs(0)), seed=0)
   forward = nnx.jit(lambda m, z, c, r, ref, t, drop: m(z, c, r, ref, t, drop_reference=drop))
   rng = np.random.default_rng(0)
