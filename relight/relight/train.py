@@ -473,8 +473,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
           residual_latents: bool = False, max_noise_fraction: float = 0.0,
           pixel_loss_weight: float = 0.0, pixel_residual: bool = False, init_from=None,
           init_from_models=("unet", "vae"), vae_ema_decay: float | None = None, heldout=None,
-          heldout_every: int = 0, heldout_frames: int = 4, heldout_scenes: int = 8, heldout_sampler_steps: int = 1,
-          overwrite: bool = False) -> dict:
+          heldout_every: int = 0, heldout_frames: int = 4, heldout_scenes: int = 8,
+          heldout_sampler_steps: int = 1, overwrite: bool = False) -> dict:
   """Trains (or resumes) a run in `out`; returns {"step", "stage", "loss", ...}.
 
   dataset: a dataset folder (manifest.json), a scene folder, or a list of them.

@@ -364,7 +364,6 @@ class MultiviewUNet(nnx.Module):
     x = self.conv_out(nnx.silu(self.norm_out(x)))
     return x.astype(jnp.float32).reshape(b, n, h, w, cfg.latent_channels)
 
-
   def _reference_code(self, cond, ref_map, drop, dtype):
     """[B, temb] code of each scene's reference conditioning latents (cond [B, N, h, w, C]),
     zero for scenes in `drop` ([B] bool or None) and without a reference."""
