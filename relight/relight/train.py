@@ -707,8 +707,8 @@ def _check_init_from(source: Path, unet_config, vae_config, image_size: int,
   elif not (source / "checkpoints").is_dir():
     raise InputError(source, "train.init_from is neither a training run (no checkpoints/ folder) "
                              f"nor an inference export (no {export_lib.EXPORT_FILE})")
-  elif tuple(models) != ("unet", "vae"):
-    raise InputError(source, f"train.init_from_models = {tuple(models)} takes its models from an "
+  elif models != ("unet", "vae"):
+    raise InputError(source, f"train.init_from_models = {models} takes its models from an "
                              "inference export; export the run first (python -m relight.cli export)")
 
 

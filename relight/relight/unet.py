@@ -319,16 +319,16 @@ class MultiviewUNet(nnx.Module):
     x = jnp.concatenate([noisy, cond, raymaps, ref_map], axis=-1)
     x = fold(x).astype(dtype)
 
-    kv_order = None
+    is_ref = raymap_lib.reference_views(ref_map)  # [B, N]
+    kv_order, drop = None, None
     if drop_reference is not None:
       # Reference view last in each scene's key order; cut it off where dropped.
-      is_ref = raymap_lib.reference_views(ref_map)  # [B, N]
       kv_order = jnp.argsort(is_ref.astype(jnp.int32), axis=1, stable=True)
       drop = jnp.asarray(drop_reference, bool).reshape(b) & is_ref.any(axis=1)
     temb = timestep_embedding(t, cfg.channels[0])
     temb = self.time_mlp2(nnx.silu(self.time_mlp1(temb.astype(dtype))))
     if cfg.reference_embedding:
-      temb = temb + self._reference_code(cond, ref_map, drop if drop_reference is not None else None, dtype)
+      temb = temb + self._reference_code(cond, is_ref, drop, dtype)
     temb = jnp.repeat(temb, n, axis=0)  # [B*N, temb]
     context = self.pose_encoder(fold(raymaps).astype(dtype))
 
@@ -364,14 +364,15 @@ class MultiviewUNet(nnx.Module):
     x = self.conv_out(nnx.silu(self.norm_out(x)))
     return x.astype(jnp.float32).reshape(b, n, h, w, cfg.latent_channels)
 
-  def _reference_code(self, cond, ref_map, drop, dtype):
-    """[B, temb] code of each scene's reference conditioning latents (cond [B, N, h, w, C]),
-    zero for scenes in `drop` ([B] bool or None) and without a reference."""
-    is_ref = raymap_lib.reference_views(ref_map)  # [B, N]
+  def _reference_code(self, cond, is_ref, drop, dtype):
+    """[B, temb] code of each scene's reference conditioning latents (cond [B, N, h, w, C];
+    is_ref [B, N] bool), zero for scenes in `drop` ([B] bool or None) and without a reference."""
     ref_latents = jnp.einsum("bn,bnhwc->bhwc", is_ref.astype(cond.dtype), cond)
     pooled = raymap_lib.pose_tokens(ref_latents, self.config.pose_grid).reshape(cond.shape[0], -1)
     code = self.reference_mlp2(nnx.silu(self.reference_mlp1(pooled.astype(dtype))))
-    keep = is_ref.any(axis=1) if drop is None else is_ref.any(axis=1) & ~drop
+    keep = is_ref.any(axis=1)
+    if drop is not None:
+      keep = keep & ~drop
     return jnp.where(keep[:, None], code, jnp.zeros_like(code))
 
 
