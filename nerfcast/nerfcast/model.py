@@ -20,6 +20,8 @@ Pipeline of one batch of rays (see docs/nerfcast_model.md for the figure):
    normal: n = normalize(n_hull + normal_residual_scale * head(...)).
 3. Everything is volume-rendered per ray. At the expected termination point
    x = o + depth d with rendered predicted normal n: d' = d - 2 (n.d) n.
+   With `normal_field` (a model that reflects) n first gains a residual from a
+   small hash grid + MLP of its own read at x: n = normalize(n + s acc r(x)).
 4. Cone casting (reflections and cast_reflections): K = `num_cone_rays`
    secondary rays, the centre d' plus K-1 on a circle of tangent-plane radius
    r = min(pixel radius + roughness, max_lobe_radius) (~1/kappa), rotated by a
@@ -65,6 +67,7 @@ from flax import nnx
 
 from nerfcast import coord
 from nerfcast import field as field_lib
+from nerfcast import grid as grid_lib
 from nerfcast import math as nmath
 from nerfcast import ref_utils
 from nerfcast import render
@@ -183,6 +186,21 @@ class NerfCastConfig:
   # object's reflections leave it) then gets the view MLP's colour, not a blend with a weaker
   # decoder's (docs/nerfcast.md, "One cone ray, read by the view MLP").
   cone_features_in_view_mlp: bool = False
+  # A shading-normal residual with a field of its own: a small hash grid and MLP read once per ray
+  # at its expected termination point x, n = normalize(n + normal_field_scale * acc * MLP(grid(x))),
+  # for d' and n.d. It starts at zero (zero output layer) and learns from the colour alone, not
+  # from the geometry's bottleneck, which the normal head reads as a linear map behind a
+  # stop-gradient. A perfect mirror turns d' by twice the normal's error: with the hull's normals
+  # (8.5 degrees median on mirror_demo) full ended 25.5 dB, with datagen's exact normals 31.2 dB,
+  # with this field 26.8 dB at 650 steps (docs/nerfcast.md, "A normal field"). Only a model that
+  # reflects (reflections) builds it; the trainer leaves it out for images lit differently (per-image
+  # embeddings), whose disagreements it fitted.
+  normal_field: bool = False
+  normal_field_scale: float = 0.3
+  normal_field_levels: int = 6
+  normal_field_max_resolution: int = 128
+  normal_field_log2_table: int = 14
+  normal_field_width: int = 32
   orientation_target: str = 'normals_pred'
   mask_weight: float = 0.1
 
@@ -217,6 +235,11 @@ class NerfCastConfig:
   def reflection_decoder(self):
     """Whether the cones have their own decoder, blended with the view MLP by beta."""
     return self.casts_cones and not self.cone_features_in_view_mlp
+
+  @property
+  def uses_normal_field(self):
+    """Whether the shading normals get the normal field's residual (only d' and n.d read them)."""
+    return self.reflections and self.normal_field
 
   @property
   def view_mlp_reads_d(self):
@@ -279,6 +302,14 @@ class NerfCastModel(nnx.Module):
       self.blend_head = field_lib.Dense(b, 1, rngs=rngs, bias_init=c.blend_bias)
       self.reflection_mlp = field_lib.MLP(b + 1 + enc + 1 + app, c.color_width, c.color_depth, 3,
                                           rngs=rngs)
+    if c.uses_normal_field:  # built last: every other parameter's init is the same with or without it
+      self.normal_grid = grid_lib.HashGrid(
+          num_levels=c.normal_field_levels, features_per_level=2, log2_table_size=c.normal_field_log2_table,
+          base_resolution=c.grid_base_resolution, max_resolution=c.normal_field_max_resolution, rngs=rngs)
+      self.normal_field_mlp = field_lib.MLP(self.normal_grid.num_features, c.normal_field_width, 1, 3,
+                                            rngs=rngs)
+      # Zero residual at first: the rendered (hull) normals lead until the colour moves it.
+      self.normal_field_mlp.out.kernel[...] = jnp.zeros_like(self.normal_field_mlp.out.kernel[...])
 
   def _log_choices(self):
     c = self.config
@@ -435,6 +466,8 @@ class NerfCastModel(nnx.Module):
     r_normals = render.expected_normal(weights, normals)
     r_npred = render.expected_normal(weights, normals_pred)
 
+    if c.uses_normal_field:
+      r_npred = self._normal_field(r_npred, origins, dirs, radii, depth, acc, cd)
     # Empty rays have a zero normal: their reflection is the view direction itself.
     refl = nmath.safe_normalize(ref_utils.reflect(dirs, r_npred))
     view_dir = refl if c.reflections else dirs
@@ -472,6 +505,16 @@ class NerfCastModel(nnx.Module):
         roughness=r_rough[:, 0], diffuse=r_diffuse, tint=r_tint, specular=specular,
         reflected_dirs=refl, normals_pred_samples=normals_pred)
     return out
+
+  def _normal_field(self, normals, origins, dirs, radii, depth, acc, cd):
+    """Rendered normals [R, 3] plus the normal field's residual at each ray's expected termination
+    point (its footprint radius * depth as the grid's std), scaled by acc so that an empty ray keeps
+    its zero normal. -> unit normals [R, 3]."""
+    x = jax.lax.stop_gradient(origins + depth[:, None] * dirs)
+    gx, gs = self._grid_inputs(x[:, None, :], (radii * depth[:, None])[:, None, :])
+    residual = self.normal_field_mlp(self.normal_grid(gx, gs, cd), cd).astype(jnp.float32)
+    scale = self.config.normal_field_scale * jax.lax.stop_gradient(acc)[:, None]
+    return nmath.safe_normalize(normals + scale * residual)
 
   def _cast_cones(self, x_bar, refl, lobe, footprint, noise, cd):
     """Secondary cone from x_bar along refl. -> averaged features [R, B], accumulation [R, 1]."""

@@ -29,7 +29,8 @@ TINY = dict(num_samples=(8, 8, 8), grid_levels=3, grid_base_resolution=4, grid_m
             prop_grid_levels=2, prop_grid_max_resolution=16, density_width=16, bottleneck_width=8,
             prop_mlp_width=8, color_width=16, color_depth=1, shading_embedding_dim=4,
             shading_mlp_width=16, appearance_embedding_dim=4, num_secondary_samples=8,
-            dir_enc_degree=2, num_multisamples=3)
+            dir_enc_degree=2, num_multisamples=3, normal_field_levels=2, normal_field_log2_table=10,
+            normal_field_max_resolution=16, normal_field_width=8)
 BOX = dict(bounded_box=True, background_rgb=(1., 1., 1.))
 
 

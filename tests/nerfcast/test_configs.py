@@ -41,6 +41,9 @@ def test_every_config_pair_parses_and_builds(base, variant):
   # A separate reflection decoder exists only where cones are cast and not read by the view MLP.
   assert hasattr(model, "reflection_mlp") == (config.casts_cones and not config.cone_features_in_view_mlp)
   assert hasattr(model, "reflection_mlp") == config.reflection_decoder
+  # The normal field only where d' reads it (cpu_small's reflecting variants).
+  reflects_on_cpu_small = base == "cpu_small.gin" and config.reflections
+  assert hasattr(model, "normal_grid") == config.uses_normal_field == reflects_on_cpu_small
 
 
 def test_paper_config_is_the_paper_model():

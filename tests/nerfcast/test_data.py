@@ -3,6 +3,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from flax import nnx
 
 from eval import imageio
 from eval.errors import InputError
@@ -257,6 +258,24 @@ def test_diffuse_measurement():
   mask = np.zeros((2, 8, 8), np.float32)
   mask[:, 4:, 4:] = 1  # the highlights are outside the mask: the object is diffuse
   assert skips.peak_ratio(shiny, mask) < 3.0
+
+
+def test_normal_field_only_for_images_lit_alike(toy, caplog):
+  """The toy scene's training frames are lit differently: with per-image embeddings the normal
+  field is left out and listed as a skip; with none (appearance "none", as for frames lit alike)
+  it is kept and built. Trainer construction only (no step compiled)."""
+  from nerfcast import train as train_lib
+  cfg = NerfCastConfig(normal_field=True, normal_field_levels=2, normal_field_log2_table=8, num_samples=(8, 8),
+                       grid_levels=2, grid_max_resolution=16, density_width=8, color_width=8, shading_mlp_width=8)
+  with caplog.at_level("WARNING", logger="nerfcast.train"):
+    trainer = train_lib.Trainer(toy, model_config=cfg, train_config=train_lib.TrainConfig(num_devices=1))
+  assert trainer.model_config.per_image_embeddings and not trainer.model_config.normal_field
+  assert any(s.startswith("normal field") for s in trainer.skips) and "no normal field" in caplog.text
+  assert "normal_grid" not in nnx.to_pure_dict(trainer.model_state)
+  trainer = train_lib.Trainer(toy, model_config=dataclasses.replace(cfg, appearance="none"),
+                              train_config=train_lib.TrainConfig(num_devices=1))
+  assert trainer.model_config.uses_normal_field and not any(s.startswith("normal field") for s in trainer.skips)
+  assert "normal_grid" in nnx.to_pure_dict(trainer.model_state)
 
 
 def test_hull_normal_prior_needs_a_hull_and_reflections(toy, caplog):

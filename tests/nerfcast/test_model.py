@@ -14,7 +14,7 @@ from nerfcast import model as model_lib
 
 pytestmark = pytest.mark.xdist_group('nerfcast_model')
 
-MAIN = tiny.config(**tiny.BOX)
+MAIN = tiny.config(**tiny.BOX, normal_field=True)  # cpu_small's normal field on every path
 
 
 def test_forward_and_grad_shapes_finite_nonzero():
@@ -35,7 +35,7 @@ def test_forward_and_grad_shapes_finite_nonzero():
   for path in [('field', 'grid', 'tables'), ('proposals', 0, 'grid', 'tables'),
                ('shading_codes',), ('shading_mlp', 'out', 'kernel'),
                ('reflection_mlp', 'out', 'kernel'), ('view_mlp', 'out', 'kernel'),
-               ('blend_head', 'kernel')]:
+               ('blend_head', 'kernel'), ('normal_field_mlp', 'out', 'kernel')]:
     leaf = g
     for key in path:
       leaf = leaf[key]
@@ -176,6 +176,46 @@ def test_hull_normal_prior_reflects_about_the_hull_normal_and_trains_finite():
   assert float(jnp.max(jnp.abs(g['view_mlp']['out']['kernel']))) > 0.
   with pytest.raises(ValueError, match='hull_normals'):
     step(state, tiny.orbit_rays(), tiny.target_batch(), jax.random.PRNGKey(0))
+
+
+def test_normal_field_adds_its_residual_at_the_surface_and_starts_at_zero():
+  """normal_field: built last and with a zero output layer, the model renders at init what the
+  model without it renders with the same weights. With a constant residual r (output bias r) the
+  shading normal is normalize(n_hull + scale * acc * r) and d' reflects about it (numpy), empty
+  rays keep d' = d, and the colour's gradient reaches the field. Without reflections (no d') the
+  model does not build it."""
+  rays, n = _hull_rays()
+  d = np.asarray(rays['directions'], np.float64)
+  base = tiny.config(**tiny.BOX, hull_normal_prior=True, normal_residual_scale=0.,
+                     view_mlp_view_direction=True)  # the hull test's config: its step is compiled
+  cfg = dataclasses.replace(base, normal_field=True, normal_field_scale=0.5)
+  batch, key = tiny.target_batch(), jax.random.PRNGKey(0)
+  _, base_state, base_step = tiny.train_step(base)
+  graphdef, state, step = tiny.train_step(cfg)
+  base_out = base_step(base_state, rays, batch, key)[2]
+  out = step(state, rays, batch, key)[2]
+  np.testing.assert_allclose(np.asarray(out['rgb']), np.asarray(base_out['rgb']), rtol=1e-6, atol=1e-7)
+  model = nnx.merge(graphdef, jax.tree.map(jnp.array, state))
+  r = np.array([0.6, -1.2, 0.9])
+  model.normal_field_mlp.out.bias[...] = jnp.asarray(r, jnp.float32)
+  _, edited = nnx.split(model)
+  loss, _, out, grads = step(edited, rays, batch, key)
+  assert bool(jnp.isfinite(loss)) and tiny.all_finite(out) and tiny.all_finite(grads)
+  acc = np.asarray(out['acc'], np.float64)[:, None]
+  live = acc[:, 0] > 1e-3
+  assert live.sum() >= 4 and (live & (np.linalg.norm(n, axis=-1) == 0)).any()
+  want_n = n + 0.5 * acc * r
+  want_n /= np.linalg.norm(want_n, axis=-1, keepdims=True)
+  np.testing.assert_allclose(np.asarray(out['normals_pred'])[live], want_n[live], atol=1e-5)
+  want = d - 2. * np.sum(d * want_n, -1, keepdims=True) * want_n
+  np.testing.assert_allclose(np.asarray(out['reflected_dirs'])[live], want[live], atol=1e-5)
+  empty = acc[:, 0] == 0.
+  np.testing.assert_allclose(np.asarray(out['reflected_dirs'])[empty], d[empty], atol=1e-6)
+  g = nnx.to_pure_dict(grads)
+  assert float(jnp.max(jnp.abs(g['normal_field_mlp']['out']['kernel']))) > 0.
+  flat = nnx.eval_shape(lambda: model_lib.NerfCastModel(dataclasses.replace(cfg, reflections=False), 3, 0,
+                                                        rngs=nnx.Rngs(0)))
+  assert not hasattr(flat, 'normal_grid') and not hasattr(flat, 'normal_field_mlp')
 
 
 def test_cone_features_in_the_view_mlp_enter_through_their_own_rows_only():

@@ -14,7 +14,7 @@ from nerfcast import render
 
 pytestmark = pytest.mark.xdist_group('nerfcast_model')
 
-MAIN = tiny.config(**tiny.BOX)
+MAIN = tiny.config(**tiny.BOX, normal_field=True)  # cpu_small's normal field on every path
 
 
 def _edit(state, fn):
