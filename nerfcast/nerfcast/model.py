@@ -466,8 +466,10 @@ class NerfCastModel(nnx.Module):
     r_normals = render.expected_normal(weights, normals)
     r_npred = render.expected_normal(weights, normals_pred)
 
+    x_bar = origins + depth[:, None] * dirs  # expected termination point
+    footprint = radii * depth[:, None]  # the pixel cone's radius there
     if c.uses_normal_field:
-      r_npred = self._normal_field(r_npred, origins, dirs, radii, depth, acc, cd)
+      r_npred = self._normal_field(r_npred, x_bar, footprint, acc, cd)
     # Empty rays have a zero normal: their reflection is the view direction itself.
     refl = nmath.safe_normalize(ref_utils.reflect(dirs, r_npred))
     view_dir = refl if c.reflections else dirs
@@ -479,10 +481,9 @@ class NerfCastModel(nnx.Module):
     out = {}
     if c.casts_cones:
       lobe = jnp.minimum(radii + r_rough, c.max_lobe_radius)
-      x_bar = origins + depth[:, None] * dirs
       if not c.secondary_geometry_grad:
         x_bar = jax.lax.stop_gradient(x_bar)
-      f_ref, acc_ref = self._cast_cones(x_bar, refl, lobe, radii * depth[:, None], noise, cd)
+      f_ref, acc_ref = self._cast_cones(x_bar, refl, lobe, footprint, noise, cd)
       out.update(secondary_acc=acc_ref[:, 0])
       if c.view_mlp_reads_cones:
         view_in = jnp.concatenate([view_in, f_ref.astype(view_in.dtype), acc_ref], -1)
@@ -506,12 +507,11 @@ class NerfCastModel(nnx.Module):
         reflected_dirs=refl, normals_pred_samples=normals_pred)
     return out
 
-  def _normal_field(self, normals, origins, dirs, radii, depth, acc, cd):
+  def _normal_field(self, normals, x_bar, footprint, acc, cd):
     """Rendered normals [R, 3] plus the normal field's residual at each ray's expected termination
-    point (its footprint radius * depth as the grid's std), scaled by acc so that an empty ray keeps
-    its zero normal. -> unit normals [R, 3]."""
-    x = jax.lax.stop_gradient(origins + depth[:, None] * dirs)
-    gx, gs = self._grid_inputs(x[:, None, :], (radii * depth[:, None])[:, None, :])
+    point x_bar [R, 3] (the pixel's footprint [R, 1] there as the grid's std), scaled by acc so that
+    an empty ray keeps its zero normal. -> unit normals [R, 3]."""
+    gx, gs = self._grid_inputs(jax.lax.stop_gradient(x_bar)[:, None, :], footprint[:, None, :])
     residual = self.normal_field_mlp(self.normal_grid(gx, gs, cd), cd).astype(jnp.float32)
     scale = self.config.normal_field_scale * jax.lax.stop_gradient(acc)[:, None]
     return nmath.safe_normalize(normals + scale * residual)
