@@ -15,7 +15,8 @@ built-in `mirror_demo` (the same shapes as perfect mirrors under one sun and sky
 fitted on its own images: sharp reflections of the sky, the horizon and of each
 other, which shiny_demo's soft studio light does not give); "goldknot" is the
 built-in `gold_knot` (a rough gold knot under one studio map, its loops seen in
-each other, fitted on its own images); "standard" is
+each other, fitted on its own images); "shinyraw" is shiny_demo fitted on its own
+images (each view under another lighting: per-image embeddings); "standard" is
 eval's analytic toy sphere. `--views` training views each (issue 11: 16-64).
 Part 1 (throughput, 1 device, the cpu_small model): train and render rays/s per
 variant, the ratio to no_reflections measured in the same process, and render
@@ -99,8 +100,11 @@ def _parse_variant(variant: str, extra_bindings=()):
                       ["TrainConfig.num_devices = 1", *extra_bindings])
 
 
-BUILTIN_OF = {"diffuse": "diffuse_demo", "shiny": "shiny_demo", "mirror": "mirror_demo", "goldknot": "gold_knot"}
-IMAGE_SET_OF = {"diffuse": None, "shiny": "relit_gt", "mirror": None, "goldknot": None, "standard": None}
+BUILTIN_OF = {"diffuse": "diffuse_demo", "shiny": "shiny_demo", "mirror": "mirror_demo", "goldknot": "gold_knot",
+              "shinyraw": "shiny_demo"}
+IMAGE_SET_OF = {"diffuse": None, "shiny": "relit_gt", "mirror": None, "goldknot": None, "standard": None,
+                "shinyraw": None}
+SCENE_DIR_OF = {"shinyraw": "shiny"}  # the same rendered scene, fitted on another image set
 # Issue 11's targets: test PSNR within 3 minutes of training on 2 cores.
 TARGET_PSNR = {"diffuse": 30.0, "shiny": 28.0}
 # camp_zipnerf scaled to cpu_small's sizes, same scoring, measured side by side with nerfcast on
@@ -116,7 +120,7 @@ def make_scenes(out: Path, size: int, names, views: int) -> dict:
   from eval.toy_scene import write_toy_scene
   scenes = {}
   for name in names:
-    path = out / "scenes" / f"{name}_{size}_{views}v"
+    path = out / "scenes" / f"{SCENE_DIR_OF.get(name, name)}_{size}_{views}v"
     if not (path / "scene.json").exists():
       if name in BUILTIN_OF:
         os.environ.setdefault("DRJIT_LIBLLVM_PATH", "/usr/lib/x86_64-linux-gnu/libLLVM-19.so")
@@ -282,6 +286,8 @@ SKIP_RULES = (
     ("masks: empty space (visual hull)", "diffuse", {}, ("DataConfig.hull_resolution = 0",), "empty space"),
     ("lit alike: no embeddings", "diffuse", {"no_embeddings_if_lit_alike": False}, (), "appearance"),
     ("relit_gt: no embeddings", "shiny", {"no_embeddings_if_lit_alike": False}, (), "appearance"),
+    ("lit differently: no normal field", "shinyraw", {"no_normal_field_if_lit_differently": False}, (),
+     "normal_field"),
 )
 MAX_RULE_LOSS_DB = 0.3  # issue 12: a rule that loses more at equal time is wrong
 

@@ -193,9 +193,11 @@ class NerfCastConfig:
   # stop-gradient. A perfect mirror turns d' by twice the normal's error: with the hull's normals
   # (8.5 degrees median on mirror_demo) full ended 25.5 dB, with datagen's exact normals 31.2 dB,
   # with this field 26.8 dB at 650 steps (docs/nerfcast.md, "A normal field"). Only a model that
-  # reflects (reflections) builds it; the trainer leaves it out for images lit differently (per-image
-  # embeddings), whose disagreements it fitted.
-  normal_field: bool = False
+  # reflects (reflections) builds it. True or False is kept as named; "auto" (cpu_small.gin) leaves
+  # the choice to nerfcast.skips, which leaves it out unless the training images are lit alike
+  # (images lit differently, or harmonized by relight, disagree, and the field fitted their
+  # disagreements); a model built with "auto" unresolved has it.
+  normal_field: bool | str = False
   normal_field_scale: float = 0.3
   normal_field_levels: int = 6
   normal_field_max_resolution: int = 128
@@ -215,6 +217,8 @@ class NerfCastConfig:
       raise ValueError(f'NerfCastConfig.orientation_target={self.orientation_target!r}')
     if self.num_cone_rays < 1:
       raise ValueError('NerfCastConfig.num_cone_rays must be >= 1')
+    if self.normal_field not in (True, False, 'auto'):
+      raise ValueError(f'NerfCastConfig.normal_field={self.normal_field!r}; expected True, False or "auto"')
 
   @property
   def spacing(self):
@@ -239,7 +243,7 @@ class NerfCastConfig:
   @property
   def uses_normal_field(self):
     """Whether the shading normals get the normal field's residual (only d' and n.d read them)."""
-    return self.reflections and self.normal_field
+    return self.reflections and self.normal_field in (True, 'auto')
 
   @property
   def view_mlp_reads_d(self):

@@ -39,6 +39,13 @@ Rules (each one a gin knob of `SkipConfig`, on by default):
 * Inputs all lit alike (`Scene.lit_alike()`, or a fitted image set that is lit
   like the reference by construction: `relit_gt`, datagen's ground-truth
   relighting) need no per-image embeddings (`appearance="none"`).
+* A normal field left to the rules (`NerfCastConfig.normal_field="auto"`, as cpu_small.gin
+  has it) is left out (`normal_field=False`) unless the fitted images are lit alike (as the
+  rule above decides it, whether or not the variant keeps embeddings): images lit differently,
+  or harmonized by relight, disagree, and the image-independent field fitted their
+  disagreements, which the per-image codes are there to absorb (make demo, ours: LPIPS 0.080
+  without it, 0.097 with it); otherwise, or with the rule off, "auto" becomes True. A model
+  without reflections never reads the field: nothing is logged there. True or False is kept.
 Only fields the model config has are changed; a rule that would change nothing
 is not logged as a skip.
 """
@@ -66,6 +73,7 @@ class SkipConfig:
   min_view_points: int = 500
   bounded_box_if_masks: bool = True
   no_embeddings_if_lit_alike: bool = True
+  no_normal_field_if_lit_differently: bool = True
 
 
 # extra_images sets rendered under the reference frame's lighting (docs/scene_format.md);
@@ -238,6 +246,18 @@ def diffuse_verdict(data, skip_config: SkipConfig) -> tuple[str, str]:
   return verdict, f"scene marked {scene.material_class!r}, materials unknown, measured: {why}"
 
 
+def _resolve_normal_field(model_config, messages: list[str], skip_config: SkipConfig, lit_alike: str | None):
+  """normal_field "auto" -> False for training images not shown lit alike (rule on), else True."""
+  if getattr(model_config, "normal_field", None) != "auto":
+    return model_config
+  if skip_config.enabled and skip_config.no_normal_field_if_lit_differently and not lit_alike:
+    if model_config.reflections:
+      messages.append("normal_field=False: training images not lit alike (lit differently, or harmonized by "
+                      "relight): no normal field")
+    return dataclasses.replace(model_config, normal_field=False)
+  return dataclasses.replace(model_config, normal_field=True)
+
+
 def apply_skips(model_config, data, skip_config: SkipConfig | None = None):
   """Returns (model_config with skips applied, list of logged skip messages).
 
@@ -247,7 +267,7 @@ def apply_skips(model_config, data, skip_config: SkipConfig | None = None):
   skip_config = skip_config or SkipConfig()
   messages: list[str] = []
   if not skip_config.enabled:
-    return model_config, messages
+    return _resolve_normal_field(model_config, messages, skip_config, None), messages
   scene = data.scene
   named = named_fields(model_config)
   if skip_config.skip_cone_casting_if_diffuse and getattr(model_config, "cast_reflections", False):
@@ -275,6 +295,7 @@ def apply_skips(model_config, data, skip_config: SkipConfig | None = None):
     lit_alike = f"all training frames share illumination {scene.illumination_ids()[0]!r}"
   if skip_config.no_embeddings_if_lit_alike and lit_alike:
     model_config = _replace(model_config, messages, named, "appearance", "none", f"{lit_alike}: no per-image embeddings")
+  model_config = _resolve_normal_field(model_config, messages, skip_config, lit_alike)
   for m in messages:
     log.warning("skip: %s", m)
   return model_config, messages

@@ -210,14 +210,6 @@ class Trainer:
         self.skips = [*self.skips, why]
       else:
         self.data.set_hull_normals(True)
-    c = self.model_config
-    if getattr(c, "uses_normal_field", False) and c.appearance != "none" and c.per_image_embeddings:
-      # Images lit differently: the per-image codes absorb their disagreements, and the image-independent
-      # normal field fitted them too (make demo, ours: LPIPS 0.080 without it, 0.097 with it).
-      why = "normal field: training images lit differently (per-image embeddings): no normal field"
-      self.model_config = dataclasses.replace(c, normal_field=False)
-      log.warning("skip: %s", why)
-      self.skips = [*self.skips, why]
     if self.data.hull_skip:
       self.skips = [*self.skips, self.data.hull_skip]
     self.mesh = sharding.make_mesh(self.config.num_devices)

@@ -1,5 +1,6 @@
 """Ray data: near/far against analytic ray-sphere geometry, image sets, skips."""
 import dataclasses
+import shutil
 
 import numpy as np
 import pytest
@@ -135,7 +136,6 @@ def test_hull_cache_is_reused_while_its_key_matches_and_recarved_otherwise(tmp_p
 
 
 def test_image_set_selects_the_extra_images_and_errors_name_the_file(toy, tmp_path):
-  import shutil
   root = tmp_path / "scene"
   shutil.copytree(toy, root)
   scene = load_scene(root)
@@ -158,7 +158,6 @@ def test_image_set_selects_the_extra_images_and_errors_name_the_file(toy, tmp_pa
 
 
 def test_skips_follow_the_scene_and_are_logged(toy, tmp_path, caplog):
-  import shutil
   data = data_lib.SceneData(toy)
   cfg = NerfCastConfig(appearance="shading_embedding", cast_reflections=True, bounded_box=False)
   # The toy sphere is marked 'standard' but has Blinn-Phong highlights (saturated in its
@@ -203,7 +202,6 @@ def test_skips_follow_the_scene_and_are_logged(toy, tmp_path, caplog):
 def test_a_variant_named_in_gin_runs_as_named(toy, tmp_path, caplog):
   # A diffuse scene fit on its relit_gt set: both the cone and the embeddings rule apply,
   # but full.gin names cast_reflections and appearance, so only the unnamed box changes.
-  import shutil
   from pathlib import Path
   from nerfcast import train as train_lib
   root = tmp_path / "named"
@@ -234,7 +232,6 @@ def test_a_variant_named_in_gin_runs_as_named(toy, tmp_path, caplog):
 def test_ground_truth_relit_set_drops_embeddings(toy, tmp_path):
   # Fitting the frames' relit_gt images (all under the reference lighting by construction):
   # no per-image embeddings, although the frames' own images are lit differently.
-  import shutil
   root = tmp_path / "with_sets"
   shutil.copytree(toy, root)
   scene = load_scene(root)
@@ -260,22 +257,55 @@ def test_diffuse_measurement():
   assert skips.peak_ratio(shiny, mask) < 3.0
 
 
-def test_normal_field_only_for_images_lit_alike(toy, caplog):
-  """The toy scene's training frames are lit differently: with per-image embeddings the normal
-  field is left out and listed as a skip; with none (appearance "none", as for frames lit alike)
-  it is kept and built. Trainer construction only (no step compiled)."""
+def test_normal_field_only_for_images_lit_alike(toy, tmp_path, caplog):
+  """normal_field "auto" (cpu_small's) is the skip rule's to resolve, by the fitted images'
+  lighting, not by the embeddings. The toy scene's frames are lit differently: the field is
+  left out and listed as a skip; so it is for the same frames given one id by relight
+  (harmonized: lit alike only approximately). Given one id by datagen (lit alike) it becomes
+  True, also where the variant keeps per-image embeddings (full.gin names appearance, as the
+  bench's mirror runs do); so it does with the rule off or skips off; a named True is kept on
+  the scene lit differently. The trainer builds the field exactly when it is True."""
+  from nerfcast import skips as skips_lib
   from nerfcast import train as train_lib
-  cfg = NerfCastConfig(normal_field=True, normal_field_levels=2, normal_field_log2_table=8, num_samples=(8, 8),
+  cfg = NerfCastConfig(normal_field="auto", normal_field_levels=2, normal_field_log2_table=8, num_samples=(8, 8),
                        grid_levels=2, grid_max_resolution=16, density_width=8, color_width=8, shading_mlp_width=8)
-  with caplog.at_level("WARNING", logger="nerfcast.train"):
-    trainer = train_lib.Trainer(toy, model_config=cfg, train_config=train_lib.TrainConfig(num_devices=1))
-  assert trainer.model_config.per_image_embeddings and not trainer.model_config.normal_field
-  assert any(s.startswith("normal field") for s in trainer.skips) and "no normal field" in caplog.text
-  assert "normal_grid" not in nnx.to_pure_dict(trainer.model_state)
-  trainer = train_lib.Trainer(toy, model_config=dataclasses.replace(cfg, appearance="none"),
-                              train_config=train_lib.TrainConfig(num_devices=1))
-  assert trainer.model_config.uses_normal_field and not any(s.startswith("normal field") for s in trainer.skips)
-  assert "normal_grid" in nnx.to_pure_dict(trainer.model_state)
+  alike, harmonized = tmp_path / "alike", tmp_path / "harmonized"
+  for root in (alike, harmonized):
+    shutil.copytree(toy, root)
+    scene = load_scene(root)
+    for f in scene.frames:
+      f.illumination = "light_00"
+    if root == harmonized:
+      scene.provenance["relight"] = {"reference": 0}
+    save_scene(scene)
+  data = {root: data_lib.SceneData(root) for root in (toy, alike, harmonized)}
+  for root in (toy, harmonized):
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="nerfcast.skips"):
+      out, messages = skips_lib.apply_skips(cfg, data[root])
+    assert out.per_image_embeddings and out.normal_field is False, root
+    assert any(m.startswith("normal_field=False") for m in messages) and "no normal field" in caplog.text
+  for root, config, fields in [(alike, cfg, {}),
+                               (alike, cfg, {"no_embeddings_if_lit_alike": False}),  # embeddings kept
+                               (toy, cfg, {"no_normal_field_if_lit_differently": False}),
+                               (toy, cfg, {"enabled": False}),
+                               (toy, dataclasses.replace(cfg, normal_field=True), {})]:
+    out, messages = skips_lib.apply_skips(config, data[root], skips_lib.SkipConfig(**fields))
+    assert out.normal_field is True and out.per_image_embeddings, (root, fields)
+    assert not any(m.startswith("normal_field") for m in messages), (root, fields)
+  assert out.appearance == "shading_embedding"  # the named True on frames lit differently
+  # Without reflections nothing reads the field: "auto" resolves to False, unlisted.
+  out, messages = skips_lib.apply_skips(dataclasses.replace(cfg, reflections=False), data[toy])
+  assert out.normal_field is False and not any(m.startswith("normal_field") for m in messages)
+  with pytest.raises(ValueError, match="normal_field"):
+    NerfCastConfig(normal_field="yes")
+  # The trainer builds the field as resolved (construction only, no step compiled).
+  one_device = train_lib.TrainConfig(num_devices=1)
+  for root, has_field in ((toy, False), (alike, True)):
+    trainer = train_lib.Trainer(root, model_config=cfg, train_config=one_device)
+    assert trainer.model_config.normal_field is has_field
+    assert ("normal_grid" in nnx.to_pure_dict(trainer.model_state)) == has_field
+    assert any(s.startswith("normal_field=False") for s in trainer.skips) == (not has_field)
 
 
 def test_hull_normal_prior_needs_a_hull_and_reflections(toy, caplog):
