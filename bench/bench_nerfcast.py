@@ -3,7 +3,8 @@
   python bench/bench_nerfcast.py [--quick] [--budgets 30,60,120,180] [--size 64] [--views 64]
       [--variants full,no_reflections] [--scenes diffuse,shiny] [--profile] [--out runs/bench_nerfcast]
       [--step_marks 200,350,500,650] [--overwrite]
-  python bench/bench_nerfcast.py --skip_rules [--rule_budgets 30,60,90,120] [--rule_seeds 0,1]  # part 4 only
+  python bench/bench_nerfcast.py --skip_rules [--rule_budgets 30,60,90,120] [--rule_seeds 0,1] \
+      [--rules 'normal field']  # part 4 only (--rules: only the rules whose name holds one of these)
   python bench/bench_nerfcast.py --base paper --throughput_only --scenes diffuse --steps 5 \
       --gin_bindings 'TrainConfig.render_chunk = 4096'  # part 1 at Zip-NeRF sizes, beside camp_zipnerf
 
@@ -302,14 +303,22 @@ def seconds_to_reach(rows: list[dict], psnr: float) -> float | None:
   return None
 
 
-def skip_rules(scenes: dict, budgets, extra, seeds=(0,)) -> list[dict]:
+def selected_rules(names) -> tuple:
+  """SKIP_RULES whose name holds one of `names` (all of them when names is empty)."""
+  rules = tuple(r for r in SKIP_RULES if not names or any(n in r[0] for n in names))
+  if not rules:
+    raise SystemExit(f"--rules {list(names)} matches no rule of {[r[0] for r in SKIP_RULES]}")
+  return rules
+
+
+def skip_rules(scenes: dict, budgets, extra, seeds=(0,), rules=SKIP_RULES) -> list[dict]:
   """Part 4: every rule on against off, at equal training seconds, per seed (the runs'
   TrainConfig.seed and DataConfig.seed); the table gives the mean over seeds (see the module doc)."""
   from nerfcast import skips as skips_lib
   on_runs, per_seed = {}, {}
   for seed in seeds:
     seeded = [*extra, f"TrainConfig.seed = {seed}", f"DataConfig.seed = {seed}"]
-    for rule, scene_name, off_fields, off_bindings, prefix in SKIP_RULES:
+    for rule, scene_name, off_fields, off_bindings, prefix in rules:
       scene_set = IMAGE_SET_OF.get(scene_name)
       if (scene_name, seed) not in on_runs:
         on_runs[scene_name, seed] = in_fresh_process(train_to_budgets, scenes[scene_name], scene_name, "default",
@@ -407,6 +416,7 @@ def main(argv=None) -> int:
                       help="part 4 only: each skip rule on against off at equal training seconds")
   parser.add_argument("--rule_budgets", default="30,60,90,120", help="part 4's training-second marks")
   parser.add_argument("--rule_seeds", default="0,1", help="part 4's seeds (its table: the mean over them)")
+  parser.add_argument("--rules", nargs="*", default=[], help="part 4: only the rules whose name holds one of these")
   parser.add_argument("--throughput_only", action="store_true", help="part 1 only")
   parser.add_argument("--base", default="cpu_small", choices=("cpu_small", "paper"),
                       help="the base config the variants layer on: cpu_small.gin, or paper.gin (Zip-NeRF sizes; "
@@ -466,8 +476,9 @@ def _run(args) -> int:
   print(f"devices: {jax.devices()} cpu cores: {os.cpu_count()} (machine may be shared: timings noisy)")
   if args.skip_rules:  # part 4 alone, on the scenes its rules fire on
     rule_budgets = [1.0, 2.0] if args.quick else sorted(float(b) for b in args.rule_budgets.split(","))
-    rule_scenes = make_scenes(out, size, sorted({r[1] for r in SKIP_RULES}), args.views)
-    table = skip_rules(rule_scenes, rule_budgets, extra, [int(x) for x in args.rule_seeds.split(",")])
+    rules = selected_rules(args.rules)
+    rule_scenes = make_scenes(out, size, sorted({r[1] for r in rules}), args.views)
+    table = skip_rules(rule_scenes, rule_budgets, extra, [int(x) for x in args.rule_seeds.split(",")], rules)
     from eval.atomic import atomic_write_text
     atomic_write_text(out / "skip_rules.json", json.dumps(table, indent=1))
     print(f"\nwrote {out / 'skip_rules.json'}")

@@ -42,6 +42,21 @@ def test_an_existing_out_of_other_files_is_refused_unless_overwrite(bench, tmp_p
   assert (other / bench.MARKER).is_file() and (other / "psnr_vs_time.csv").read_text() == "someone else's table\n"
 
 
+def test_rules_are_selected_by_name_and_every_rule_fires_on_its_scene_s_image_set(bench):
+  names = [r[0] for r in bench.SKIP_RULES]
+  assert [r[0] for r in bench.selected_rules([])] == names
+  assert [r[0] for r in bench.selected_rules(["normal field"])] == ["lit differently: no normal field"]
+  assert [r[0] for r in bench.selected_rules(["no embeddings", "box"])] == [
+      n for n in names if "no embeddings" in n or "box" in n]
+  with pytest.raises(SystemExit, match="matches no rule"):
+    bench.selected_rules(["no such rule"])
+  # Every rule's scene is one the bench can make, fitted on an image set it knows.
+  for rule in bench.SKIP_RULES:
+    assert rule[1] in bench.BUILTIN_OF and rule[1] in bench.IMAGE_SET_OF, rule
+  # shinyraw is shiny_demo's own (raw) views: the same rendered folder as "shiny".
+  assert bench.BUILTIN_OF["shinyraw"] == bench.BUILTIN_OF["shiny"] and bench.IMAGE_SET_OF["shinyraw"] is None
+
+
 def test_seconds_to_reach_interpolates_between_budget_points(bench):
   # Part 4's "seconds saved": a run at 20 dB after 30 s and 26 dB after 60 s reaches 23 dB
   # half-way between (45 s), 10 dB a third of the way from 0 dB at 0 s (15 s), 27 dB never.
