@@ -18,6 +18,7 @@ import numpy as np
 from skimage import data
 from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
+from eval import platforms
 from eval import lpips as lpips_lib
 from eval import protocol as protocol_lib
 
@@ -60,6 +61,7 @@ def baseline(pred, gt, lpips_cfg):
 
 
 def main():
+  platforms.skip_absent_tpu()  # eval.platforms: no libtpu start-up errors on a CPU box
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   ap.add_argument("--quick", action="store_true", help="4 images of 128x128")
   ap.add_argument("--n", type=int, default=36)

@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
+from eval import platforms
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -56,6 +58,7 @@ def timed(fn, reps):
 
 
 def main(argv=None):
+  platforms.skip_absent_tpu()  # eval.platforms: no libtpu start-up errors on a CPU box
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("--config", choices=["cpu64", "tiny"], default="cpu64")
   parser.add_argument("--reps", type=int, default=3)

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from eval import platforms
 from relight import sampling
 from relight import schedule as sched
 from relight.unet import MultiviewUNet, UNetConfig, host_init
@@ -123,6 +124,7 @@ def plot(rows, path):
 
 
 def main():
+  platforms.skip_absent_tpu()  # eval.platforms: no libtpu start-up errors on a CPU box
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
   parser.add_argument("--quick", action="store_true", help="few step counts, small reference")
   parser.add_argument("--plot", help="write a work-precision plot (png) here")

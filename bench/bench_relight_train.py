@@ -30,6 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from eval import platforms
+
 
 # Per config: the N measured, scenes per step, whether the device-scaling part runs. cpu64's
 # batch and N are its training run's (gin_configs/relight/cpu64.gin: batch 4, stages N = 2, 4, 8).
@@ -96,6 +98,7 @@ def scaling_child(devices, frames, global_batch):
 
 
 def main():
+  platforms.skip_absent_tpu()  # eval.platforms: no libtpu start-up errors on a CPU box
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   p.add_argument("--quick", action="store_true", help="N in {1, 2}, devices {1, 2}: a check, not figures")
   p.add_argument("--config", default="tiny", choices=tuple(RUNS),

@@ -5,6 +5,8 @@ import math
 import os
 import sys
 
+from eval import platforms
+
 
 class InputError(ValueError):
   """Bad input: names the offending file (or folder) and the problem.
@@ -32,8 +34,10 @@ def from_os_error(err: OSError) -> InputError | None:
 def run_cli(action) -> int:
   """Runs action() of a command line; bad input becomes one line on stderr and exit 2.
 
-  action returns the exit code (None for 0).
+  action returns the exit code (None for 0). JAX's TPU backend is left out first on a machine
+  without TPU chips (eval.platforms: libtpu's start-up errors are not the user's problem).
   """
+  platforms.skip_absent_tpu()
   try:
     return action() or 0
   except InputError as err:

@@ -40,6 +40,7 @@ import sys
 import time
 from pathlib import Path
 
+from eval import platforms
 from eval.atomic import atomic_write_text
 from eval.errors import InputError
 from launch.steps import StepFailed, python_module, run_step
@@ -398,6 +399,7 @@ def combine(out: Path, *, turntable: str | None = None) -> Path | None:
 
 
 def main(argv=None) -> int:
+  platforms.skip_absent_tpu()  # before any job or evaluation starts JAX here
   p = argparse.ArgumentParser(prog="python -m launch.sweep", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--scenes", nargs="*", type=Path, default=[])

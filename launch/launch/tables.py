@@ -26,6 +26,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from eval import platforms
 from eval import scene as scene_lib
 from eval.atomic import atomic_write_text
 from eval.errors import InputError
@@ -126,6 +127,7 @@ def claims_markdown(table: int, results: list[dict], group_sizes) -> str:
 
 
 def main(argv=None) -> int:
+  platforms.skip_absent_tpu()  # before any job or evaluation starts JAX here
   p = argparse.ArgumentParser(prog="python -m launch.tables", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--table", type=int, required=True, choices=(1, 3, 5))
