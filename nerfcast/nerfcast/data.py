@@ -33,7 +33,9 @@ settings, and `save_hull_cache()` writes a freshly carved one there.
 
 Hull normals (`set_hull_normals(True)`, for a model with `hull_normal_prior`): every
 ray that meets the hull also carries `hull_normals` [..., 3], the outward normal of
-the smoothed hull where it enters (nerfcast.hull.hull_normals); zero for the others.
+the smoothed hull where it enters (nerfcast.hull.hull_normals): the soft hull of the
+masks' coverage (`soft_hull_normals`), or the carved hull where a ray misses the soft
+one; zero for the rays that meet no hull.
 """
 from __future__ import annotations
 
@@ -67,6 +69,14 @@ class DataConfig:
   # 64 px images: a voxel about a pixel's footprint at the object.
   hull_resolution: int = 64
   hull_margin_px: float = 1.0
+  # Hull normals (a model with hull_normal_prior) from the soft hull of the masks' coverage
+  # (nerfcast.hull.soft_hull), blurred by `soft_hull_sigma` voxels, where a ray crosses its 1/2
+  # level; the carved hull's (blurred by 1.5 voxels) for the rest and with soft_hull_normals off.
+  # On mirror_demo's test views (64 views, 64^3): 2.0 degrees median error against datagen's normal
+  # AOV (mean 5.8) where the carved hull has 8.4 (mean 12.5); full's test PSNR per step +0.7 dB at
+  # 1300 steps (docs/nerfcast.md, "Normals from the soft hull").
+  soft_hull_normals: bool = True
+  soft_hull_sigma: float = 1.0
   seed: int = 0
 
   def __post_init__(self):
@@ -138,6 +148,7 @@ class SceneData:
     self.config = config or DataConfig()
     self.hull_cache = Path(hull_cache) if hull_cache is not None else None
     self._hull_grids = None  # (occupancy, grown), made once
+    self._soft_hull_grid = None  # the soft hull, made once where hull normals need it
     self._hull_unsaved = False
     self.hull_carved = False  # whether this load carved the hull (False: none, or read from the cache)
     self.with_hull_normals = False  # whether rays carry `hull_normals` (set_hull_normals)
@@ -229,9 +240,25 @@ class SceneData:
     near, far = rays["near"].reshape(-1, 1), rays["far"].reshape(-1, 1)
     hit = far[:, 0] > near[:, 0]
     normals = np.zeros((len(hit), 3), np.float32)
-    normals[hit] = hull_lib.hull_normals(self.hull, *self.box(), rays["origins"].reshape(-1, 3)[hit],
-                                         rays["directions"].reshape(-1, 3)[hit], near[hit], far[hit])
+    origins, directions = rays["origins"].reshape(-1, 3)[hit], rays["directions"].reshape(-1, 3)[hit]
+    normals[hit] = hull_lib.hull_normals(self.hull, *self.box(), origins, directions, near[hit], far[hit])
+    if self.config.soft_hull_normals:
+      soft = hull_lib.hull_normals(self._soft_hull(), *self.box(), origins, directions, near[hit], far[hit],
+                                   sigma=self.config.soft_hull_sigma)
+      # A ray that grazes the carved hull may miss the soft one, inside it: the carved hull's normal.
+      crossed = np.linalg.norm(soft, axis=-1) > 0.5
+      normals[np.flatnonzero(hit)[crossed]] = soft[crossed]
+      log.info("hull normals: %.1f%% of the rays from the soft hull, the rest from the carved one",
+               100 * crossed.mean() if len(crossed) else 0.0)
     return {**rays, "hull_normals": normals.reshape(lead + (3,))}
+
+  def _soft_hull(self) -> np.ndarray:
+    """The training masks' soft hull (nerfcast.hull.soft_hull) over the carved one: made once."""
+    if self._soft_hull_grid is None:
+      split = self.train_split
+      self._soft_hull_grid = hull_lib.soft_hull(split.masks, split.intrinsics, split.camera_to_world,
+                                                *self.box(), self.hull)
+    return self._soft_hull_grid
 
   def set_hull_normals(self, enabled: bool) -> None:
     """Whether rays carry `hull_normals`: the train and test rays gain or lose them in place

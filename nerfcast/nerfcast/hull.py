@@ -12,6 +12,11 @@ through that grown grid and narrows its [near, far] to the first and last occupi
 voxel (with a march step of padding each side); a ray that meets no occupied voxel
 gets an empty interval (near = far), which renders as the known background.
 
+`soft_hull` is the hull's smooth twin for normals: at each voxel the least coverage, over the
+views, of the (anti-aliased, bilinearly read) masks where its centre projects; its 1/2 level lies
+within a fraction of a pixel of every silhouette, where the carved hull is a voxel-and-margin
+staircase. `hull_normals` marches either.
+
 Everything here is numpy, run once when a scene is loaded. Carving takes seconds
 (3 s at 16 views, 8 s at 64), so a run keeps its hull in `hull.npz` (`read_cache`,
 `write_cache`), keyed by a hash of everything the carve reads (`cache_key`).
@@ -82,6 +87,47 @@ def carve(masks, intrinsics, camera_to_world, box_min, box_max, resolution: int 
     hit[seen] = dist[row[seen], col[seen]] <= np.ceil(reach)
     keep &= ~seen | hit
   return keep.reshape((resolution,) * 3)
+
+
+def _bilinear(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+  """image [H, W] at pixel coordinates xy [P, 2] (pixel (i, j)'s centre at (j + 1/2, i + 1/2),
+  as `carve` reads them; the border pixels extend outward) -> [P]."""
+  h, w = image.shape
+  x, y = xy[:, 0] - 0.5, xy[:, 1] - 0.5
+  x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+  fx, fy = x - x0, y - y0
+
+  def at(i, j):
+    return image[np.clip(i, 0, h - 1), np.clip(j, 0, w - 1)]
+
+  return ((1 - fy) * ((1 - fx) * at(y0, x0) + fx * at(y0, x0 + 1))
+          + fy * ((1 - fx) * at(y0 + 1, x0) + fx * at(y0 + 1, x0 + 1)))
+
+
+def soft_hull(masks, intrinsics, camera_to_world, box_min, box_max, occupancy) -> np.ndarray:
+  """The soft hull [R, R, R] float in [0, 1] of N views' masks [N, H, W] (coverage in [0, 1]).
+
+  At each voxel of `occupancy` (the carved hull, [R, R, R] bool): the least mask coverage over
+  the views whose image its centre projects into (bilinear between pixel centres); 1 where no view
+  sees it. Voxels outside `occupancy` are 0: some view sees them over a pixel off its mask. The
+  1/2 level set is the silhouettes' cone intersection to a fraction of a pixel, so its normals
+  (`hull_normals`) follow the object where the carved hull's follow the voxels.
+  """
+  occupancy = np.asarray(occupancy, bool)
+  resolution = occupancy.shape[0]
+  centres = _voxel_centres(box_min, box_max, resolution).reshape(-1, 3)
+  inside = np.flatnonzero(occupancy.reshape(-1))
+  pts = centres[inside]
+  least = np.ones(len(pts))
+  masks = np.asarray(masks, np.float64)
+  for mask, k, c2w in zip(masks.reshape(masks.shape[:3]), intrinsics, camera_to_world):
+    h, w = mask.shape
+    xy, depth = cameras.project_points(k, c2w, pts)
+    seen = (depth > 1e-6) & (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
+    least[seen] = np.minimum(least[seen], _bilinear(mask, xy[seen]))
+  out = np.zeros(centres.shape[0])
+  out[inside] = least
+  return out.reshape(occupancy.shape)
 
 
 def grow(occupancy) -> np.ndarray:
@@ -228,8 +274,8 @@ def hull_normals(occupancy, box_min, box_max, origins, directions, near, far, si
                  chunk: int = 16384) -> np.ndarray:
   """Outward unit normals [P, 3] of the smoothed hull where each ray enters it (zero: no entry).
 
-  The occupancy [R, R, R] is blurred by a Gaussian of `sigma` voxels; a ray enters
-  where the blur first exceeds 1/2, marched from `near` (rays already narrowed by
+  The occupancy [R, R, R] (the carved hull, bool, or `soft_hull`'s coverage) is blurred by a
+  Gaussian of `sigma` voxels; a ray enters where the blur first exceeds 1/2, marched from `near` (rays already narrowed by
   `hull_intervals`, so the crossing lies within a few voxels) at a quarter voxel; its
   normal is -grad(blur) there. Carving's facets are a voxel or two wide, so the blur
   is what makes these normals follow the object's silhouettes rather than the voxels.

@@ -216,3 +216,57 @@ def test_hull_normals_march_the_same_samples_from_further_out():
   crossed = np.linalg.norm(ref, axis=-1) > 0.99  # the others graze the grown hull and never cross
   assert crossed.mean() > 0.8
   np.testing.assert_allclose(out, ref, atol=1e-4)
+
+
+def _coverage_views(n, size=32, supersample=8, seed=0):
+  """n views of the toy sphere as in _views, its masks anti-aliased: each pixel's coverage from
+  supersample^2 analytic rays (a finer camera's binary mask, box-averaged)."""
+  masks, ks, c2ws = _views(n, size, seed)
+  fine = size * supersample
+  focal = fine * 1.2
+  intr = Intrinsics(focal, focal, fine / 2, fine / 2, fine, fine)
+  cover = [shade_sphere(c2w, intr, 0)[1].reshape(size, supersample, size, supersample).mean((1, 3))
+           for c2w in c2ws]
+  return np.stack(cover), ks, c2ws
+
+
+def test_soft_hull_is_the_spheres_coverage_level_set():
+  """The soft hull of anti-aliased masks: 0 outside the carved hull, in [0, 1], over 1/2 inside the
+  sphere and under it a voxel and a half outside (the 24 views' cone intersection bulges a
+  little past a sphere between the views)."""
+  masks, ks, c2ws = _coverage_views(24)
+  occ = hull.carve(masks, ks, c2ws, *BOX, resolution=32, margin_px=1.0)
+  soft = hull.soft_hull(masks, ks, c2ws, *BOX, occ)
+  assert soft.shape == occ.shape and np.all((soft >= 0) & (soft <= 1)) and np.all(soft[~occ] == 0)
+  r = np.linalg.norm(_centres(32), axis=-1)
+  voxel = 2.0 / 32
+  assert np.all(soft[r < RADIUS - 0.5 * voxel] > 0.5)
+  seen_by = sum(_seen(k, c2w, _centres(32).reshape(-1, 3), 32) for k, c2w in zip(ks, c2ws)).reshape(occ.shape)
+  assert np.all(soft[(r > RADIUS + 1.5 * voxel) & (seen_by >= 3)] < 0.5)
+
+
+def test_soft_hull_normals_follow_the_sphere_closer_than_the_carved_hulls():
+  """Rays of 4 new views of the toy sphere (24 anti-aliased 32 px masks, 32^3 voxels): the normal
+  where each enters the soft hull, against the sphere's where it meets it; the carved hull's
+  normals (what hull_normal_prior had before) have several times its error."""
+  masks, ks, c2ws = _coverage_views(24)
+  occ = hull.carve(masks, ks, c2ws, *BOX, resolution=32, margin_px=1.0)
+  soft = hull.soft_hull(masks, ks, c2ws, *BOX, occ)
+  _, ks_new, c2ws_new = _views(4, seed=7)
+  rays = cameras.pixel_rays(ks_new, c2ws_new, 32, 32)
+  o, d = rays["origins"].reshape(-1, 3).astype(np.float64), rays["directions"].reshape(-1, 3).astype(np.float64)
+  near, far = hull.hull_intervals(hull.grow(occ), *BOX, o, d, np.full((len(o), 1), 0.5), np.full((len(o), 1), 6.0))
+  b = np.sum(o * d, -1)
+  disc = b * b - (np.sum(o * o, -1) - RADIUS**2)
+  truth = (o + (-b - np.sqrt(np.maximum(disc, 0.0)))[:, None] * d) / RADIUS
+  inside = (disc > 0) & (-np.sum(truth * d, -1) > 0.3)  # away from the silhouette
+  assert inside.sum() > 500
+
+  def error(normals):
+    return np.degrees(np.arccos(np.clip(np.sum(normals * truth, -1), -1, 1)))[inside]
+
+  soft_err = error(hull.hull_normals(soft, *BOX, o, d, near, far, sigma=1.0))
+  carved_err = error(hull.hull_normals(occ, *BOX, o, d, near, far, sigma=1.5))
+  # Measured: soft 2.25 / 4.73 degrees (median / p90), carved 9.83 / 17.84.
+  assert np.median(soft_err) < 3.0 and np.percentile(soft_err, 90) < 6.5
+  assert np.median(soft_err) < 0.4 * np.median(carved_err)
