@@ -53,4 +53,6 @@ def skip_absent_tpu() -> str | None:
     return None
   platforms = platforms_without_tpu()
   jax.config.update("jax_platforms", platforms)
+  # Its subprocesses (a bench's spawned runs, the demo's and a sweep's jobs) start alike.
+  os.environ["JAX_PLATFORMS"] = platforms
   return platforms

@@ -10,8 +10,14 @@ from eval import platforms
 CHILD = """
 from eval import errors, platforms
 import jax
+import os, subprocess, sys
 def show():
   print("devices", jax.devices()[0].platform)
+  # A process this one starts (a spawned run, a launched job) inherits the choice.
+  child = subprocess.run([sys.executable, "-c", "import jax; print('child', jax.devices()[0].platform)"],
+                         capture_output=True, text=True)
+  print(child.stdout.strip())
+  sys.stderr.write(child.stderr)
 errors.run_cli(show)
 """
 
@@ -43,7 +49,7 @@ def test_a_command_line_on_a_cpu_box_starts_no_tpu_backend():
   env = {k: v for k, v in os.environ.items() if k != "JAX_PLATFORMS"}
   proc = _child(env)
   assert proc.returncode == 0, proc.stderr[-2000:]
-  assert "devices cpu" in proc.stdout
+  assert "devices cpu" in proc.stdout and "child cpu" in proc.stdout
   if not platforms.has_tpu_chips():
     # Without the rule libtpu (installed under CI) prints its metadata probe's errors here.
     assert "TPU" not in proc.stderr, proc.stderr[-2000:]
