@@ -1,6 +1,6 @@
 """nerfcast bench: time to quality, throughput, compile time, and where a step's time goes.
 
-  python bench/bench_nerfcast.py [--quick] [--budgets 30,60,120,180] [--size 64] [--views 64]
+  python bench/bench_nerfcast.py [--quick] [--budgets 30,60,120,180,300] [--size 64] [--views 64]
       [--variants full,no_reflections] [--scenes diffuse,shiny] [--profile] [--out runs/bench_nerfcast]
       [--step_marks 200,350,500,650] [--overwrite]
   python bench/bench_nerfcast.py --skip_rules [--rule_budgets 30,60,90,120] [--rule_seeds 0,1] \
@@ -398,7 +398,8 @@ def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--quick", action="store_true",
                       help="short check: tiny model, 16x16 standard scene, full vs no_reflections, 1 s and 2 s budgets")
-  parser.add_argument("--budgets", default="30,60,120,180", help="training-second marks, comma-separated")
+  parser.add_argument("--budgets", default="30,60,120,180,300",
+                      help="training-second marks, comma-separated (issue 11: 30 / 60 / 120 / 300 s, and 180 s, where the plateau is due)")
   parser.add_argument("--step_marks", default=None, type=_step_marks,
                       help="part 2 at these step counts instead of seconds (e.g. 200,350,500,650): PSNR per "
                            "step, which a loaded machine does not change")

@@ -173,7 +173,9 @@ class NerfCastConfig:
   # colour loss through d' pulls them there while they are noise) and cone casting lost to
   # no_reflections; from the hull (10 degrees median error on mirror_demo) full leads it on
   # shiny_demo by 3.6 dB at 650 steps and 2.5-3.3 dB at equal time (docs/nerfcast.md, "Normals
-  # from the hull"). Scenes without a hull skip it (nerfcast.train).
+  # from the hull"). Scenes without a hull skip it (nerfcast.train). The rays' hull normals are
+  # the soft hull's where they cross it (nerfcast.data.DataConfig.soft_hull_normals: 2 degrees
+  # median error on mirror_demo, the carved hull's 8).
   hull_normal_prior: bool = False
   normal_residual_scale: float = 0.1
   # The view MLP also reads enc(d), the viewing direction, beside enc(d'): the reflected
