@@ -240,16 +240,19 @@ class SceneData:
     near, far = rays["near"].reshape(-1, 1), rays["far"].reshape(-1, 1)
     hit = far[:, 0] > near[:, 0]
     normals = np.zeros((len(hit), 3), np.float32)
-    origins, directions = rays["origins"].reshape(-1, 3)[hit], rays["directions"].reshape(-1, 3)[hit]
-    normals[hit] = hull_lib.hull_normals(self.hull, *self.box(), origins, directions, near[hit], far[hit])
+    rows = np.flatnonzero(hit)
+    origins, directions = rays["origins"].reshape(-1, 3), rays["directions"].reshape(-1, 3)
     if self.config.soft_hull_normals:
-      soft = hull_lib.hull_normals(self._soft_hull(), *self.box(), origins, directions, near[hit], far[hit],
-                                   sigma=self.config.soft_hull_sigma)
-      # A ray that grazes the carved hull may miss the soft one, inside it: the carved hull's normal.
+      soft = hull_lib.hull_normals(self._soft_hull(), *self.box(), origins[rows], directions[rows], near[rows],
+                                   far[rows], sigma=self.config.soft_hull_sigma)
       crossed = np.linalg.norm(soft, axis=-1) > 0.5
-      normals[np.flatnonzero(hit)[crossed]] = soft[crossed]
+      normals[rows[crossed]] = soft[crossed]
       log.info("hull normals: %.1f%% of the rays from the soft hull, the rest from the carved one",
                100 * crossed.mean() if len(crossed) else 0.0)
+      # A ray that grazes the carved hull may miss the soft one, inside it: the carved hull's normal.
+      rows = rows[~crossed]
+    normals[rows] = hull_lib.hull_normals(self.hull, *self.box(), origins[rows], directions[rows], near[rows],
+                                          far[rows])
     return {**rays, "hull_normals": normals.reshape(lead + (3,))}
 
   def _soft_hull(self) -> np.ndarray:

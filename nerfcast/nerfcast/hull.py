@@ -65,6 +65,12 @@ def _pixel_distance(mask: np.ndarray, cap: int) -> np.ndarray:
   return dist
 
 
+def _in_image(xy, depth, height: int, width: int) -> np.ndarray:
+  """Whether points projected to pixel coordinates xy [P, 2] at depth [P] lie in front of the
+  camera and inside its [height, width] image -> [P] bool."""
+  return (depth > 1e-6) & (xy[:, 0] >= 0) & (xy[:, 0] < width) & (xy[:, 1] >= 0) & (xy[:, 1] < height)
+
+
 def carve(masks, intrinsics, camera_to_world, box_min, box_max, resolution: int = 64,
           margin_px: float = 1.0) -> np.ndarray:
   """Visual hull occupancy [R, R, R] bool of the box from N views' masks [N, H, W]."""
@@ -76,7 +82,7 @@ def carve(masks, intrinsics, camera_to_world, box_min, box_max, resolution: int 
     h, w = mask.shape
     xy, depth = cameras.project_points(k, c2w, centres)
     col, row = np.floor(xy[:, 0]).astype(np.int64), np.floor(xy[:, 1]).astype(np.int64)
-    seen = (depth > 1e-6) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    seen = _in_image(xy, depth, h, w)
     # Each voxel's projected half-diagonal, in pixels: how far off the mask its
     # centre may land while the voxel still overlaps it.
     focal = float(max(k[0, 0], k[1, 1]))
@@ -119,11 +125,10 @@ def soft_hull(masks, intrinsics, camera_to_world, box_min, box_max, occupancy) -
   inside = np.flatnonzero(occupancy.reshape(-1))
   pts = centres[inside]
   least = np.ones(len(pts))
-  masks = np.asarray(masks, np.float64)
-  for mask, k, c2w in zip(masks.reshape(masks.shape[:3]), intrinsics, camera_to_world):
+  for mask, k, c2w in zip(np.asarray(masks, np.float64), intrinsics, camera_to_world):
     h, w = mask.shape
     xy, depth = cameras.project_points(k, c2w, pts)
-    seen = (depth > 1e-6) & (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
+    seen = _in_image(xy, depth, h, w)
     least[seen] = np.minimum(least[seen], _bilinear(mask, xy[seen]))
   out = np.zeros(centres.shape[0])
   out[inside] = least
@@ -275,9 +280,9 @@ def hull_normals(occupancy, box_min, box_max, origins, directions, near, far, si
   """Outward unit normals [P, 3] of the smoothed hull where each ray enters it (zero: no entry).
 
   The occupancy [R, R, R] (the carved hull, bool, or `soft_hull`'s coverage) is blurred by a
-  Gaussian of `sigma` voxels; a ray enters where the blur first exceeds 1/2, marched from `near` (rays already narrowed by
-  `hull_intervals`, so the crossing lies within a few voxels) at a quarter voxel; its
-  normal is -grad(blur) there. Carving's facets are a voxel or two wide, so the blur
+  Gaussian of `sigma` voxels; a ray enters where the blur first exceeds 1/2, marched from
+  `near` (rays already narrowed by `hull_intervals`, so the crossing lies within a few voxels)
+  at a quarter voxel; its normal is -grad(blur) there. Carving's facets are a voxel or two wide, so the blur
   is what makes these normals follow the object's silhouettes rather than the voxels.
   """
   lo, hi = np.asarray(box_min, np.float64), np.asarray(box_max, np.float64)
