@@ -56,16 +56,18 @@ def render_heldout(out: Path) -> Path:
 
 
 def load_heldout(dataset: Path, image_size: int) -> list[dict]:
-  """Per scene: inputs, targets [V, S, S, 3] in [-1, 1], masks [V, S, S], cameras, reference, class."""
+  """Per scene: inputs, targets [V, S, S, 3] in [-1, 1], masks [V, S, S], cameras, reference, class,
+  and the reference lookup [V, S, S, 3] (relight.lookup: a baseline, and what a model trained on it
+  is conditioned on)."""
   from eval.scene import load_scene
   from relight import data as data_lib
   scenes = []
   for path in data_lib.dataset_scene_paths(dataset):
-    arrays = data_lib.load_scene_arrays(path, image_size)
+    arrays = data_lib.load_scene_arrays(path, image_size, reference_lookup=True)
     scene = load_scene(path, check_files=False)
     scenes.append({"name": path.name, "class": scene.material_class, "inputs": arrays.inputs,
                    "targets": arrays.targets, "c2w": arrays.camera_to_world, "K": arrays.intrinsics,
-                   "ref": arrays.reference_index, "masks": arrays.masks})
+                   "ref": arrays.reference_index, "masks": arrays.masks, "lookup": arrays.lookup})
   return scenes
 
 
@@ -120,7 +122,7 @@ def relight_all(model, scenes, group_size, steps, guidance, sampler,
   for s in scenes:
     relit = relight_cli.relight_views(model, s["inputs"], s["c2w"], s["K"], s["ref"], group_size,
                                       steps=steps, guidance=guidance, sampler=sampler, masks=s["masks"],
-                                      change_blur_px=change_blur_px)
+                                      change_blur_px=change_blur_px, lookup=s["lookup"])
     pred = s["inputs"].copy()  # the reference keeps its pixels (and is not scored)
     for v, img in relit.items():
       pred[v] = img
@@ -161,7 +163,9 @@ def main(argv=None) -> int:
   if a.quick:
     a.group_sizes, steps_list, guidance_list = sorted({1, max(a.group_sizes)}), steps_list[:1], guidance_list[:1]
   heldout = a.heldout or render_heldout(a.out / "heldout")
+  t0 = time.perf_counter()
   scenes = load_heldout(heldout, model.image_size)
+  lookup_seconds = time.perf_counter() - t0  # loading, the hulls and the lookups
   rows = []
 
   def add(name, n, steps, guidance, preds, seconds):
@@ -174,12 +178,14 @@ def main(argv=None) -> int:
   t0 = time.perf_counter()
   transfer = [baselines.color_transfer(to_unit(s["inputs"]), s["masks"], s["ref"]) * 2 - 1 for s in scenes]
   add("colour transfer", "-", "-", "-", transfer, time.perf_counter() - t0)
+  add("reference lookup (no model)", "-", "-", "-", [s["lookup"] for s in scenes], lookup_seconds)
   t0 = time.perf_counter()
   add("VAE ceiling (relit_gt round trip)", "-", "-", "-", vae_round_trip(model, scenes), time.perf_counter() - t0)
   if model.record.get("pixel_residual"):
     t0 = time.perf_counter()
     add("ceiling: relit_gt composed in px", "-", "-", "-", composed_ceiling(
-        model, scenes, transfer if model.record.get("color_transfer_inputs") else [s["inputs"] for s in scenes]),
+        model, scenes, [s["lookup"] for s in scenes] if model.record.get("reference_lookup_inputs")
+        else transfer if model.record.get("color_transfer_inputs") else [s["inputs"] for s in scenes]),
         time.perf_counter() - t0)
   # Oracles read relit_gt: how much of colour transfer's error is global colour, how much shading.
   add("oracle: affine colour from gt", "-", "-", "-",
@@ -201,7 +207,9 @@ def main(argv=None) -> int:
     preds, seconds = relight_all(model, scenes, n + 1, steps_list[0], guidance_list[0], a.sampler, sigma)
     add(f"model, change low-passed {sigma:g} px", n, steps_list[0], guidance_list[0], preds, seconds)
 
-  ident, transfer_row = rows[0], rows[1]
+  by_method = {r["method"]: r for r in rows}
+  ident, transfer_row = by_method["identity (no relighting)"], by_method["colour transfer"]
+  lookup_row = by_method["reference lookup (no model)"]
   print(f"\n== relit non-reference views vs relit_gt: {heldout} ({len(scenes)} scenes: "
         f"{sum(s['class'] == 'standard' for s in scenes)} standard, {sum(s['class'] == 'shiny' for s in scenes)} shiny; "
         f"{model.image_size} px; checkpoint {a.checkpoint}, sampler {a.sampler})")
@@ -214,13 +222,15 @@ def main(argv=None) -> int:
                  f"| {r['seconds']:7.1f} |")
   print("\n".join(lines))
   best = max((r for r in rows if r["method"].startswith("model")), key=lambda r: r["psnr"])
-  vae = rows[2]
+  vae = by_method["VAE ceiling (relit_gt round trip)"]
   checks = [
       (f"PSNR >= 20 dB ({best['psnr']:.2f})", best["psnr"] >= 20),
       (f"PSNR >= colour transfer + 3 dB ({transfer_row['psnr'] + 3:.2f})", best["psnr"] >= transfer_row["psnr"] + 3),
       ("SSIM above both baselines", best["ssim"] > max(ident["ssim"], transfer_row["ssim"])),
       ("LPIPS below both baselines", best["lpips"] < min(ident["lpips"], transfer_row["lpips"])),
       (f"VAE round trip >= 28 dB ({vae['psnr']:.2f})", vae["psnr"] >= 28),
+      (f"PSNR above the reference lookup it is conditioned on ({lookup_row['psnr']:.2f})",
+       best["psnr"] > lookup_row["psnr"]),
   ]
   by_n = {r["N"]: r["psnr"] for r in rows if r["method"] == "model" and r["steps"] == steps_list[0]
           and r["guidance"] == guidance_list[0]}

@@ -207,12 +207,15 @@ def _relight_group(model: LoadedModel, inputs, c2w, intrinsics, *, steps, guidan
 
 def relight_views(model: LoadedModel, inputs, camera_to_world, intrinsics, reference: int, group_size: int,
                   *, steps, guidance, sampler, seed=0, progress=False, masks=None,
-                  change_blur_px=None) -> dict:
+                  change_blur_px=None, lookup=None) -> dict:
   """Relights every view of one scene at the model's resolution in groups with the reference.
 
   inputs [V, S, S, 3] in [-1, 1], camera_to_world [V, 4, 4], intrinsics [V, 3, 3] (pixels of S),
   masks [V, S, S] foreground coverage or None (all foreground): a model trained on
   colour-transferred inputs (its record's "color_transfer_inputs") gets them so here too.
+  lookup [V, S, S, 3] in [-1, 1]: the views' reference lookup (relight.lookup.scene_lookup), what
+  a model trained on it (its record's "reference_lookup_inputs") is conditioned on; such a model
+  needs it.
   change_blur_px: sigma of the low-pass of each view's change over its conditioning image inside
   the mask (conditioning.low_passed_change); None takes the checkpoint's (change_blur_default).
   Returns {view: relit [S, S, 3] in [-1, 1]} for every view but the reference.
@@ -220,7 +223,11 @@ def relight_views(model: LoadedModel, inputs, camera_to_world, intrinsics, refer
   groups = relight_groups(len(inputs), reference, group_size)
   sigma = change_blur_default(model) if change_blur_px is None else _check_change_blur(change_blur_px, "change_blur_px")
   masks = np.ones(inputs.shape[:3], np.float32) if masks is None else masks
-  if model.record.get("color_transfer_inputs"):
+  if model.record.get("reference_lookup_inputs"):
+    if lookup is None:
+      raise ValueError("this model is conditioned on the reference lookup: pass lookup (relight.lookup.scene_lookup)")
+    inputs = np.asarray(lookup, np.float32)
+  elif model.record.get("color_transfer_inputs"):
     inputs = data_lib.color_transferred(inputs, masks, reference)
   relit = {}
   from tqdm import tqdm
@@ -272,9 +279,14 @@ def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=
   inputs = np.clip(data_lib.box_downsample(srgb.images, size), 0, 1) * 2 - 1
   intrinsics = data_lib.scale_intrinsics(srgb.intrinsics, size / srgb.width)
   masks = None if srgb.masks is None else data_lib.box_downsample(srgb.masks[..., None], size)[..., 0]
+  lookup = None
+  if model.record.get("reference_lookup_inputs"):
+    from relight import lookup as lookup_lib
+    lookup = lookup_lib.scene_lookup(scene.root, inputs, np.ones(inputs.shape[:3], np.float32) if masks is None
+                                     else masks, ref)
   relit = relight_views(model, inputs, srgb.camera_to_world, intrinsics, ref, group_size, steps=steps,
                         guidance=guidance, sampler=sampler, seed=seed, progress=progress, masks=masks,
-                        change_blur_px=change_blur_px)
+                        change_blur_px=change_blur_px, lookup=lookup)
   ref_id = train_frames[ref].illumination
   with atomic_dir(out_dir, RELIGHT_MARKER, {"reference": ref, "groups": groups}, overwrite=overwrite) as tmp:
     shutil.copytree(scene.root, tmp, dirs_exist_ok=True)

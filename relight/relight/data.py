@@ -96,9 +96,13 @@ class SceneArrays:
   intrinsics: np.ndarray      # [V, 3, 3]
   reference_index: int
   masks: np.ndarray = None    # [V, S, S] foreground coverage in [0, 1] (ones without masks)
+  lookup: np.ndarray = None   # [V, S, S, 3] the reference lookup's conditioning images (relight.lookup)
 
 
-def load_scene_arrays(path, image_size: int, target_set: str = "relit_gt") -> SceneArrays:
+def load_scene_arrays(path, image_size: int, target_set: str = "relit_gt", *, reference_lookup: bool = False,
+                      lookup_cache=None) -> SceneArrays:
+  """A scene's training views at `image_size`; with `reference_lookup`, also their reference
+  lookup (relight.lookup.scene_lookup, kept in `lookup_cache` when given)."""
   scene = load_scene(path, check_files=False)
   inputs = load_split(scene, "train", color_space="srgb")
   targets = load_split(scene, "train", image_set=target_set, color_space="srgb")
@@ -113,13 +117,18 @@ def load_scene_arrays(path, image_size: int, target_set: str = "relit_gt") -> Sc
     return np.clip(small, 0.0, 1.0) * 2.0 - 1.0
 
   masks = np.ones(inputs.images.shape[:3], np.float32) if inputs.masks is None else inputs.masks
-  return SceneArrays(
+  arrays = SceneArrays(
       inputs=to_unit(inputs.images).astype(np.float32),
       targets=to_unit(targets.images).astype(np.float32),
       camera_to_world=inputs.camera_to_world.astype(np.float32),
       intrinsics=scale_intrinsics(inputs.intrinsics, factor),
       reference_index=int(inputs.reference_index),
       masks=box_downsample(masks[..., None].astype(np.float32), image_size)[..., 0])
+  if reference_lookup:
+    from relight import lookup as lookup_lib
+    arrays.lookup = lookup_lib.scene_lookup(scene.root, arrays.inputs, arrays.masks, arrays.reference_index,
+                                            cache_dir=lookup_cache)
+  return arrays
 
 
 def color_transferred(inputs: np.ndarray, masks: np.ndarray, reference: int) -> np.ndarray:
@@ -154,7 +163,8 @@ class SceneBatchIterator:
 
   def __init__(self, scene_paths, *, global_batch: int, frames: int, image_size: int,
                seed: int = 0, target_set: str = "relit_gt", process_index: int = 0,
-               process_count: int = 1, cache_size: int = 256, color_transfer: bool = False):
+               process_count: int = 1, cache_size: int = 256, color_transfer: bool = False,
+               reference_lookup: bool = False, lookup_cache=None):
     self.scene_paths = [Path(p) for p in scene_paths]
     if not self.scene_paths:
       raise ValueError("a training dataset needs at least one scene")
@@ -172,6 +182,11 @@ class SceneBatchIterator:
     self._cache: dict[int, SceneArrays] = {}
     self._cache_size = cache_size
     self.color_transfer = bool(color_transfer)
+    # Conditioning images from the reference lookup (relight.lookup: colour transfer, then the
+    # reference's colours read through the hull), a function of the whole scene and its reference,
+    # so made once per scene (and kept on disk in `lookup_cache` across epochs and restarts).
+    self.reference_lookup = bool(reference_lookup)
+    self.lookup_cache = lookup_cache
 
   # -- state
   def state(self) -> dict:
@@ -191,7 +206,9 @@ class SceneBatchIterator:
     if index not in self._cache:
       if len(self._cache) >= self._cache_size:
         self._cache.pop(next(iter(self._cache)))
-      self._cache[index] = load_scene_arrays(self.scene_paths[index], self.image_size, self.target_set)
+      self._cache[index] = load_scene_arrays(self.scene_paths[index], self.image_size, self.target_set,
+                                             reference_lookup=self.reference_lookup,
+                                             lookup_cache=self.lookup_cache)
     return self._cache[index]
 
   def sample(self, epoch: int, position: int) -> dict:
@@ -201,7 +218,9 @@ class SceneBatchIterator:
     rng = np.random.default_rng([self.seed, epoch, position, 1])
     views = choose_views(len(arrays.inputs), arrays.reference_index, self.frames, rng)
     inputs = arrays.inputs[views]
-    if self.color_transfer:  # views[0] is the reference
+    if self.reference_lookup:  # every view against the scene's reference, views[0]
+      inputs = arrays.lookup[views]
+    elif self.color_transfer:  # views[0] is the reference
       inputs = color_transferred(inputs, arrays.masks[views], 0)
     return {"inputs": inputs, "targets": arrays.targets[views],
             "camera_to_world": arrays.camera_to_world[views], "intrinsics": arrays.intrinsics[views]}

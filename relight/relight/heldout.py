@@ -29,22 +29,27 @@ class HeldoutGroups:
   intrinsics: np.ndarray       # [B, N, 3, 3]
   names: list                  # scene names
   material_classes: list
+  lookup: np.ndarray = None    # [B, N, S, S, 3] the reference lookup's conditioning images (relight.lookup)
 
 
-def load_groups(dataset, *, frames: int, image_size: int, max_scenes: int | None = None) -> HeldoutGroups:
-  """The first group (reference + next frames - 1 views) of each held-out scene."""
+def load_groups(dataset, *, frames: int, image_size: int, max_scenes: int | None = None,
+                reference_lookup: bool = False, lookup_cache=None) -> HeldoutGroups:
+  """The first group (reference + next frames - 1 views) of each held-out scene; with
+  `reference_lookup`, also their reference lookup (relight.lookup, over the whole scene)."""
   paths = [p for d in (dataset if isinstance(dataset, (list, tuple)) else [dataset])
            for p in data_lib.dataset_scene_paths(d)][:max_scenes]
-  rows = {k: [] for k in ("inputs", "targets", "masks", "camera_to_world", "intrinsics")}
+  keys = ("inputs", "targets", "masks", "camera_to_world", "intrinsics") + (("lookup",) if reference_lookup else ())
+  rows = {k: [] for k in keys}
   names, classes = [], []
   for path in paths:
-    arrays = data_lib.load_scene_arrays(path, image_size)
+    arrays = data_lib.load_scene_arrays(path, image_size, reference_lookup=reference_lookup,
+                                        lookup_cache=lookup_cache)
     scene = load_scene(path, check_files=False)
     others = [v for v in range(len(arrays.inputs)) if v != arrays.reference_index]
     views = [arrays.reference_index] + others[:frames - 1]
     if len(views) < frames:
       raise ValueError(f"{path}: {len(views)} training views, a group of {frames} needs more")
-    for k in ("inputs", "targets", "masks", "camera_to_world", "intrinsics"):
+    for k in keys:
       rows[k].append(getattr(arrays, k)[views])
     names.append(scene.root.name)
     classes.append(scene.material_class)
@@ -65,7 +70,11 @@ def group_psnr(relit, groups: HeldoutGroups) -> np.ndarray:
 
 
 def baseline_images(groups: HeldoutGroups) -> dict:
-  """{"identity", "color transfer"} -> [B, N, S, S, 3] in [-1, 1]."""
+  """{"identity", "color transfer"} (and "reference lookup" where the groups carry it)
+  -> [B, N, S, S, 3] in [-1, 1]."""
   transfer = np.stack([baselines.color_transfer(to_unit(x), m, 0) for x, m in
                        zip(groups.inputs, groups.masks)]) * 2.0 - 1.0
-  return {"identity": groups.inputs, "color transfer": transfer}
+  out = {"identity": groups.inputs, "color transfer": transfer}
+  if groups.lookup is not None:
+    out["reference lookup"] = groups.lookup
+  return out

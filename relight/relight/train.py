@@ -350,18 +350,24 @@ class HeldoutScorer:
   baselines of the same views) and heldout.png. Cheap: `sampler_steps` DDIM steps
   without guidance on reference + (frames - 1) views of each scene."""
 
-  FIELDS = ("step", "stage", "frames", "train_seconds", "psnr", "identity_psnr", "color_transfer_psnr")
+  FIELDS = ("step", "stage", "frames", "train_seconds", "psnr", "identity_psnr", "color_transfer_psnr",
+            "reference_lookup_psnr")
 
   def __init__(self, out: Path, dataset, *, every: int, frames: int, max_scenes: int, image_size: int,
                sampler_steps: int, resume_step: int, color_transfer: bool = False, residual: bool = False,
-               pixel_residual: bool = False):
+               pixel_residual: bool = False, reference_lookup: bool = False, lookup_cache=None):
     self.every, self.sampler_steps, self.residual = int(every), int(sampler_steps), bool(residual)
     self.pixel_residual = bool(pixel_residual)
     self.groups = heldout_lib.load_groups(dataset, frames=frames, image_size=image_size,
-                                          max_scenes=max_scenes)
+                                          max_scenes=max_scenes, reference_lookup=reference_lookup,
+                                          lookup_cache=lookup_cache)
     g = self.groups  # what the model is conditioned on (the baselines below use the raw inputs)
-    self.cond_inputs = np.stack([data_lib.color_transferred(x, m, 0) for x, m in zip(g.inputs, g.masks)]) \
-        if color_transfer else g.inputs
+    if reference_lookup:
+      self.cond_inputs = g.lookup
+    elif color_transfer:
+      self.cond_inputs = np.stack([data_lib.color_transferred(x, m, 0) for x, m in zip(g.inputs, g.masks)])
+    else:
+      self.cond_inputs = g.inputs
     self.baselines = {k: float(heldout_lib.group_psnr(v, self.groups).mean())
                       for k, v in heldout_lib.baseline_images(self.groups).items()}
     self.log = CsvLog(out / "heldout.csv", self.FIELDS, resume_step)
@@ -383,7 +389,9 @@ class HeldoutScorer:
     value = float(heldout_lib.group_psnr(np.asarray(relit), g).mean())
     self.log.write(step=step, stage=stage, frames=frames, train_seconds=f"{train_seconds:.1f}",
                    psnr=f"{value:.3f}", identity_psnr=f"{self.baselines['identity']:.3f}",
-                   color_transfer_psnr=f"{self.baselines['color transfer']:.3f}")
+                   color_transfer_psnr=f"{self.baselines['color transfer']:.3f}",
+                   reference_lookup_psnr=f"{self.baselines['reference lookup']:.3f}"
+                   if "reference lookup" in self.baselines else "")
     return value
 
   def close(self):
@@ -405,8 +413,10 @@ def plot_heldout(csv_path: Path, png_path: Path) -> None:
   fig, ax = plt.subplots(figsize=(7, 4))
   ax.plot(minutes, [float(r["psnr"]) for r in rows], "o-", label="model (EMA)")
   for key, label, style in (("identity_psnr", "identity (no relighting)", ":"),
-                            ("color_transfer_psnr", "colour transfer", "--")):
-    ax.axhline(float(rows[-1][key]), color="gray", linestyle=style, label=label)
+                            ("color_transfer_psnr", "colour transfer", "--"),
+                            ("reference_lookup_psnr", "reference lookup (relight.lookup)", "-.")):
+    if rows[-1].get(key):
+      ax.axhline(float(rows[-1][key]), color="gray", linestyle=style, label=label)
   ax.set_xlabel("training minutes")
   ax.set_ylabel("held-out PSNR (dB)")
   ax.legend()
@@ -474,7 +484,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
           pixel_loss_weight: float = 0.0, pixel_residual: bool = False, init_from=None,
           init_from_models=("unet", "vae"), vae_ema_decay: float | None = None, heldout=None,
           heldout_every: int = 0, heldout_frames: int = 4, heldout_scenes: int = 8,
-          heldout_sampler_steps: int = 1, overwrite: bool = False) -> dict:
+          heldout_sampler_steps: int = 1, reference_lookup_inputs: bool = False, lookup_cache=None,
+          overwrite: bool = False) -> dict:
   """Trains (or resumes) a run in `out`; returns {"step", "stage", "loss", ...}.
 
   dataset: a dataset folder (manifest.json), a scene folder, or a list of them.
@@ -492,6 +503,11 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
   color_transfer_inputs: condition on the input images colour-transferred to the reference
     (relight.data.color_transferred; the CLI does the same for a model trained so, from its
     record), so the network learns the shading rather than the global colour.
+  reference_lookup_inputs: condition on the reference lookup instead (relight.lookup: each view
+    colour-transferred, then given the reference's colours where the reference sees the same
+    normal or reflected direction on the visual hull of the scene's masks); recorded, and the
+    CLI does the same. Each scene is looked up once, kept in `lookup_cache` (default
+    OUT/lookup_cache; `python -m relight.lookup` fills it ahead in parallel).
   residual_latents: the denoiser diffuses relit - input latents (losses.diffusion_loss's
     residual), recorded so that sampling adds the input back (relight.conditioning).
   max_noise_fraction: fraction of scenes trained at t = 1, where the shipped 1-step sampler
@@ -533,7 +549,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
                decoder_stage=decoder_stage, color_transfer_inputs=color_transfer_inputs,
                residual_latents=residual_latents, max_noise_fraction=max_noise_fraction,
                pixel_loss_weight=pixel_loss_weight, pixel_residual=pixel_residual, init_from=init_from,
-               init_from_models=init_from_models, vae_ema_decay=vae_ema_decay, overwrite=overwrite)
+               init_from_models=init_from_models, vae_ema_decay=vae_ema_decay, overwrite=overwrite,
+               reference_lookup_inputs=reference_lookup_inputs, lookup_cache=lookup_cache)
   state, record, start = _resume(run)
   out, mesh = run.out, run.mesh
   stop = StopFlag()
@@ -549,7 +566,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
                                max_scenes=heldout_scenes, image_size=image_size,
                                sampler_steps=heldout_sampler_steps, resume_step=start,
                                color_transfer=color_transfer_inputs, residual=residual_latents,
-                               pixel_residual=pixel_residual)
+                               pixel_residual=pixel_residual,
+                               reference_lookup=reference_lookup_inputs, lookup_cache=run.iterator.lookup_cache)
     state, record, step, loss, stopped = _stage_loop(run, state, record, start, stop, log, scorer)
   finally:
     stop.uninstall()
@@ -574,7 +592,7 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
            latent_scale_batches, progress, stop_at_step, decoder_stage, color_transfer_inputs,
            residual_latents, max_noise_fraction=0.0, pixel_loss_weight=0.0, pixel_residual=False,
            init_from=None, init_from_models=("unet", "vae"), vae_ema_decay=None, overwrite=False,
-           views=1) -> _Run:
+           views=1, reference_lookup_inputs=False, lookup_cache=None) -> _Run:
   """Checks the arguments and reads the dataset (before anything is written), then makes
   the run folder, mesh, data iterator, models, initial state, step functions and
   checkpointer. Arguments: train's."""
@@ -638,7 +656,9 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
   iterator = data_lib.SceneBatchIterator(
       scene_paths, global_batch=batch_size, frames=plan.stages[0].frames, image_size=image_size,
       seed=seed, process_index=jax.process_index(), process_count=jax.process_count(),
-      color_transfer=color_transfer_inputs)
+      color_transfer=color_transfer_inputs, reference_lookup=reference_lookup_inputs,
+      lookup_cache=(Path(lookup_cache) if lookup_cache is not None else out / "lookup_cache")
+      if reference_lookup_inputs else None)
 
   # Models and state: built concretely (tiny) then laid out on the mesh.
   unet, vae = build_models(unet_config, vae_config, seed)
@@ -659,7 +679,8 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
   end = plan.total_steps if stop_at_step is None else min(plan.total_steps, stop_at_step)
   record_fields = {"unet_config": _config_dict(unet_config), "vae_config": _config_dict(vae_config),
                    "image_size": image_size, "color_transfer_inputs": bool(color_transfer_inputs),
-                   "residual_latents": bool(residual_latents), "pixel_residual": bool(pixel_residual)}
+                   "residual_latents": bool(residual_latents), "pixel_residual": bool(pixel_residual),
+                   "reference_lookup_inputs": bool(reference_lookup_inputs)}
   if init_from is not None:
     record_fields["init_from"] = str(Path(init_from).absolute())
     record_fields["init_from_models"] = list(init_from_models)

@@ -1,0 +1,220 @@
+"""Reference lookup: each view reads the reference view's colours through the visual hull.
+
+A relit view must show the object as the reference light shows it, and the reference view is
+the one place that light is seen. On the visual hull of the scene's masks every pixel has a
+normal n and, with its viewing direction d, a reflected direction r = d - 2 (d.n) n. Under one
+light, a diffuse surface looks alike where n is alike, a mirror where r is alike. So each pixel
+of a view takes the reference's colours at the reference pixels of nearby n and of nearby r
+(von Mises kernels on the sphere, `kappa`), half each: the object lit by the reference's light,
+seen from the view, with no learning, so new lights cost it nothing.
+
+Held-out set of bench/bench_relight_quality.py (2026-12-24, hull normals from 9 masks, kappa
+20): 19.84 dB against colour transfer's 17.94 (standard 21.62 / 19.52, mirrors 18.07 / 16.35);
+the normal lookup alone 18.92, the reflected-direction lookup alone 19.59 (docs/relight_train.md,
+"Reference lookup").
+
+Where the reference sees no similar direction (kernel weight small against `prior_weight`),
+the view keeps its colour-transferred colours; pixels the hull misses keep them too. The
+reference comes back as it is. The model (train.reference_lookup_inputs) conditions on these
+images and corrects them.
+
+Geometry comes from the scene: cameras, masks and bounds (nerfcast's hull: `view_geometry`).
+A scene without masks has no hull: no lookup (`view_geometry` returns None).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+KAPPA = 20.0  # von Mises concentration: exp(kappa (cos - 1)) is 1/e at 18 degrees
+PRIOR_WEIGHT = 1.0  # kernel weight at which the lookup and the view's own colours count alike
+# The lookup is a kernel mean, smooth: the view's own detail (its colour-transferred image less
+# its masked Gaussian blur of DETAIL_SIGMA_PX pixels at the model's size) is added back at
+# DETAIL_GAIN. Held-out set: 19.83 dB / SSIM 0.735 / LPIPS 0.121 without it, 19.88 / 0.736 / 0.094
+# with it (gain 1: 19.48 / 0.709 / 0.092; sigma 3: 19.85 / 0.735 / 0.096).
+DETAIL_SIGMA_PX = 4.0
+DETAIL_GAIN = 0.5
+MAX_KEYS = 4096  # reference pixels read at most (a 512 px reference is subsampled evenly)
+QUERY_CHUNK = 8192
+
+
+def view_geometry(scene, image_size: int):
+  """(normals, directions, hit) of every training view at `image_size`, or None without masks.
+
+  scene: an eval.scene.Scene or its folder. normals, directions [V, S, S, 3] unit (world
+  space; the hull's outward normal where the pixel's ray enters it), hit [V, S, S] bool (the
+  ray enters the hull and has a normal). Pixel blocks of a larger scene are averaged.
+  """
+  from nerfcast import data as nerf_data
+  quiet = logging.getLogger(nerf_data.__name__)
+  level = quiet.level
+  quiet.setLevel(logging.ERROR)  # the empty-space message is the reconstruction's, not ours
+  try:
+    folder = scene if isinstance(scene, (str, Path)) else scene.root
+    data = nerf_data.SceneData(folder, nerf_data.DataConfig(), load_test=False)
+    if data.hull is None:
+      return None
+    data.set_hull_normals(True)
+  finally:
+    quiet.setLevel(level)
+  rays = data.train.rays
+  normals, directions = np.asarray(rays["hull_normals"], np.float64), np.asarray(rays["directions"], np.float64)
+  v, h, w = normals.shape[:3]
+  if h != w or h % image_size:
+    raise ValueError(f"views of {w}x{h} cannot be box-averaged to {image_size} px")
+  f = h // image_size
+  pool = lambda x: x.reshape(v, image_size, f, image_size, f, -1).mean(axis=(2, 4))
+  hit = pool((np.linalg.norm(normals, axis=-1, keepdims=True) > 0.5).astype(np.float64))[..., 0] > 0.999
+  normals, directions = pool(normals), pool(directions)
+  unit = lambda x: x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
+  return unit(normals).astype(np.float32), unit(directions).astype(np.float32), hit
+
+
+def reflected(directions, normals):
+  """r = d - 2 (d.n) n: [..., 3] for unit d, n [..., 3]."""
+  return directions - 2.0 * np.sum(directions * normals, -1, keepdims=True) * normals
+
+
+def _kernel_mean(queries, keys, values, kappa):
+  """Von Mises-weighted mean of values [K, C] at queries [Q, 3] -> (mean [Q, C], weight [Q, 1])."""
+  means, weights = [], []
+  for start in range(0, len(queries), QUERY_CHUNK):
+    w = np.exp(kappa * (queries[start:start + QUERY_CHUNK] @ keys.T - 1.0))
+    total = w.sum(1, keepdims=True)
+    means.append((w @ values) / np.maximum(total, 1e-30))
+    weights.append(total)
+  return np.concatenate(means), np.concatenate(weights)
+
+
+def masked_blur(images, masks, sigma):
+  """Gaussian blur of images [V, S, S, C] over the masks [V, S, S] only (normalised by the
+  blurred mask, so the background neither leaks in nor dims the border)."""
+  from relight.conditioning import gaussian_blur_matrix
+  rows = np.asarray(gaussian_blur_matrix(images.shape[1], sigma), np.float64)
+  cols = np.asarray(gaussian_blur_matrix(images.shape[2], sigma), np.float64)
+  blur = lambda x: np.einsum("ij,vjkc,lk->vilc", rows, x, cols)
+  w = masks[..., None]
+  return blur(w * images) / np.maximum(blur(w), 1e-6)
+
+
+def reference_lookup(colors, masks, normals, directions, hit, reference: int, kappa: float = KAPPA,
+                     prior_weight: float = PRIOR_WEIGHT, detail_sigma: float = DETAIL_SIGMA_PX,
+                     detail_gain: float = DETAIL_GAIN):
+  """Every view's foreground read from the reference's (see module doc).
+
+  colors [V, S, S, 3] in [0, 1] (the colour-transferred views: what a pixel keeps where the
+  reference has nothing to give), masks [V, S, S] coverage, normals, directions [V, S, S, 3]
+  unit, hit [V, S, S] bool (view_geometry). -> [V, S, S, 3] in [0, 1]; view `reference` and
+  the background unchanged. detail_sigma, detail_gain: the view's own detail added back (see
+  DETAIL_SIGMA_PX); gain 0 leaves it out.
+  """
+  colors = np.asarray(colors, np.float64)
+  masks = np.clip(np.asarray(masks, np.float64), 0.0, 1.0)
+  normals, directions = np.asarray(normals, np.float64), np.asarray(directions, np.float64)
+  refl = reflected(directions, normals)
+  keys = np.flatnonzero(((masks[reference] > 0.5) & hit[reference]).ravel())
+  out = colors.copy()
+  if len(keys) == 0:
+    return out
+  keys = keys[np.linspace(0, len(keys) - 1, min(len(keys), MAX_KEYS)).round().astype(int)]
+  ref_n, ref_r = normals[reference].reshape(-1, 3)[keys], refl[reference].reshape(-1, 3)[keys]
+  ref_c = colors[reference].reshape(-1, 3)[keys]
+  others = np.arange(len(colors)) != reference
+  detail = np.zeros_like(colors)
+  if detail_gain > 0 and others.any():
+    detail[others] = detail_gain * (colors[others] - masked_blur(colors[others], masks[others], detail_sigma))
+  for v in range(len(colors)):
+    if v == reference:
+      continue
+    where = (masks[v] > 0) & hit[v]  # only the pixels the result keeps are looked up
+    if not where.any():
+      continue
+    by_n, _ = _kernel_mean(normals[v][where], ref_n, ref_c, kappa)
+    by_r, w_r = _kernel_mean(refl[v][where], ref_r, ref_c, kappa)
+    # Trust follows the reflected lookup's weight (min(w_n, w_r) trusted the normal lookup less and
+    # kept more colour transfer: 19.47 dB against 19.83 on the held-out set).
+    trust = masks[v][where][:, None] * w_r / (w_r + prior_weight)
+    looked_up = 0.5 * (by_n + by_r) + detail[v][where]
+    out[v][where] = trust * looked_up + (1.0 - trust) * colors[v][where]
+  return np.clip(out, 0.0, 1.0)
+
+
+CACHE_VERSION = 2
+
+
+def _cache_file(cache_dir, scene_root: Path, image_size: int) -> Path:
+  """One file per (scene, size, lookup settings); the scene file's size and mtime are in the key,
+  so a re-rendered scene is looked up again."""
+  import hashlib
+  stat = (scene_root / "scene.json").stat()
+  key = json.dumps([str(scene_root.resolve()), image_size, KAPPA, PRIOR_WEIGHT, MAX_KEYS, DETAIL_SIGMA_PX,
+                    DETAIL_GAIN, CACHE_VERSION,
+                    stat.st_size, stat.st_mtime_ns])
+  return Path(cache_dir) / f"{scene_root.name}-{hashlib.sha1(key.encode()).hexdigest()[:16]}.npy"
+
+
+def scene_lookup(scene_root, inputs, masks, reference: int, *, cache_dir=None):
+  """The conditioning images of a scene's training views: each view colour-transferred to the
+  reference (relight.baselines.color_transfer), then read from the reference through the hull
+  (reference_lookup). inputs [V, S, S, 3] in [-1, 1] at the model's size S, masks [V, S, S].
+  -> [V, S, S, 3] float32 in [-1, 1]. A scene without masks (no hull) gets colour transfer only.
+
+  cache_dir: where results are kept between calls (a training run's folder: each scene is
+  looked up once, not once an epoch); None computes every time.
+  """
+  from relight import baselines
+  scene_root = Path(scene_root)
+  size = int(np.shape(inputs)[1])
+  path = _cache_file(cache_dir, scene_root, size) if cache_dir is not None else None
+  if path is not None and path.exists():
+    try:
+      cached = np.load(path)
+      if cached.shape == np.shape(inputs):
+        return cached
+    except (OSError, ValueError):
+      pass  # a damaged cache file is computed again and replaced
+  colors = baselines.color_transfer(np.clip((np.asarray(inputs) + 1) / 2, 0, 1), masks, reference)
+  geometry = view_geometry(scene_root, size)
+  looked_up = colors if geometry is None else reference_lookup(colors, masks, *geometry, reference)
+  out = (looked_up * 2.0 - 1.0).astype(np.float32)
+  if path is not None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+      np.save(f, out)
+    os.replace(tmp, path)
+  return out
+
+
+def main(argv=None) -> int:
+  """python -m relight.lookup --dataset D --image-size 64 --cache DIR [--shard i --num-shards n]:
+  fills a training run's lookup cache ahead of training (the trainer's `train.lookup_cache`),
+  shards in parallel processes."""
+  import argparse
+  from eval.errors import int_at_least, run_cli
+  p = argparse.ArgumentParser(prog="python -m relight.lookup", description=main.__doc__)
+  p.add_argument("--dataset", type=Path, required=True, nargs="+")
+  p.add_argument("--image-size", type=int_at_least(1), required=True)
+  p.add_argument("--cache", type=Path, required=True)
+  p.add_argument("--shard", type=int_at_least(0), default=0)
+  p.add_argument("--num-shards", type=int_at_least(1), default=1)
+  a = p.parse_args(argv)
+
+  def run():
+    from tqdm import tqdm
+    from relight import data as data_lib
+    paths = [s for d in a.dataset for s in data_lib.dataset_scene_paths(d)][a.shard::a.num_shards]
+    for path in tqdm(paths, desc=f"reference lookup shard {a.shard}/{a.num_shards}"):
+      arrays = data_lib.load_scene_arrays(path, a.image_size)
+      scene_lookup(path, arrays.inputs, arrays.masks, arrays.reference_index, cache_dir=a.cache)
+    return 0
+  return run_cli(run)
+
+
+if __name__ == "__main__":
+  import sys
+  sys.exit(main())

@@ -1,0 +1,204 @@
+"""Reference lookup (relight.lookup) against analytic spheres: a mirror and a matte sphere
+under smooth environments, where each view's image under the reference's light is known in
+closed form."""
+import numpy as np
+import pytest
+
+from eval import cameras, imageio
+from eval.scene import Bounds, Frame, Intrinsics, Scene, save_scene
+from relight import baselines, lookup
+
+SIZE = 32
+RADIUS = 0.5
+
+
+def _env(k, u):
+  """A smooth environment per light k: colour [..., 3] of direction u [..., 3] (unit)."""
+  if k == 0:  # the reference's: a sky gradient along z with a warm side along +x
+    c = np.stack([0.55 + 0.3 * u[..., 2] + 0.1 * u[..., 0], 0.5 + 0.35 * u[..., 2], 0.45 + 0.4 * u[..., 2]], -1)
+  else:  # others: lit from elsewhere, in other colours
+    rng = np.random.default_rng(k)
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    t = u @ axis
+    c = (0.5 + 0.25 * rng.random(3)) + np.outer(t.reshape(-1), 0.3 + 0.2 * rng.random(3)).reshape(u.shape)
+  return np.clip(c, 0.0, 1.0)
+
+
+def _hits(intr, c2w, size):
+  """(hit [S, S], normal, direction [S, S, 3]) of the sphere at each pixel centre."""
+  rays = cameras.pixel_rays(intr.matrix()[None], c2w[None], size, size)
+  o, d = rays["origins"][0].astype(np.float64), rays["directions"][0].astype(np.float64)
+  b = np.sum(o * d, -1)
+  disc = b * b - (np.sum(o * o, -1) - RADIUS**2)
+  t = -b - np.sqrt(np.maximum(disc, 0.0))
+  n = o + t[..., None] * d
+  return disc > 0, n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12), d
+
+
+def _sphere_views(num, seed=0, supersample=4):
+  """(intrinsics, c2w, coverage [S, S] anti-aliased, centre hit, normal, direction) per view:
+  datagen's masks are coverage, which the soft hull reads (binary masks give a hull whose
+  normals are off by about 17 degrees here, too coarse to read a mirror by)."""
+  rng = np.random.default_rng(seed)
+  focal = SIZE * 1.2
+  intr = Intrinsics(focal, focal, SIZE / 2, SIZE / 2, SIZE, SIZE)
+  fine = Intrinsics(focal * supersample, focal * supersample, SIZE * supersample / 2, SIZE * supersample / 2,
+                    SIZE * supersample, SIZE * supersample)
+  out = []
+  for _ in range(num):
+    v = rng.normal(size=3)
+    v[2] = abs(v[2]) * 0.8 + 0.1
+    c2w = cameras.look_at(2.5 * v / np.linalg.norm(v), np.zeros(3))
+    hit, n, d = _hits(intr, c2w, SIZE)
+    coverage = _hits(fine, c2w, SIZE * supersample)[0].reshape(SIZE, supersample, SIZE, supersample).mean((1, 3))
+    out.append((intr, c2w, coverage, hit, n, d))
+  return out
+
+
+def _write_scene(root, views, images):
+  frames = []
+  for k, ((intr, c2w, coverage, _, _, _), image) in enumerate(zip(views, images)):
+    name = f"train_{k:03d}"
+    imageio.write_image(root / "images" / f"{name}.png", image, color_space="srgb")
+    imageio.write_png(root / "masks" / f"{name}.png", coverage[..., None].astype(np.float32))
+    frames.append(Frame(name=name, image=f"images/{name}.png", mask=f"masks/{name}.png", color_space="srgb",
+                        intrinsics=intr, camera_to_world=c2w, split="train", illumination=f"light_{k:02d}",
+                        is_reference=k == 0))
+  save_scene(Scene(root=root, name="sphere", frames=frames, bounds=Bounds("sphere", (0, 0, 0), 0.6),
+                   material_class="shiny", illuminations={f"light_{k:02d}": {"map": None} for k in range(len(views))}))
+
+
+def _psnr(a, b, where):
+  return -10 * np.log10(np.mean((a[where] - b[where]) ** 2))
+
+
+def _interior(hit):
+  """The mask eroded by 2 px: away from the silhouette, where the hull's normals are reliable."""
+  out = hit.copy()
+  for _ in range(2):
+    p = np.pad(out, 1)
+    out = out & p[:-2, 1:-1] & p[2:, 1:-1] & p[1:-1, :-2] & p[1:-1, 2:]
+  return out
+
+
+# Median / least gain in dB over colour transfer across the 23 views (measured 2026-12-24: mirror
+# 3.01 / 1.04 on the hull's normals, 5.37 / 1.35 on the exact ones; matte 0.55 / -0.77 and 1.48 /
+# 0.31). The matte gain is small: half the lookup reads by reflected direction, right for the
+# held-out set's mirrors and wrong for a matte sphere.
+MIN_MEDIAN_GAIN = {("mirror", "hull"): 2.0, ("mirror", "exact"): 4.0, ("matte", "hull"): 0.3, ("matte", "exact"): 1.0}
+
+
+@pytest.mark.parametrize("material", ["mirror", "matte"])
+def test_lookup_relights_analytic_spheres_closer_than_colour_transfer(material, tmp_path):
+  """Each view's image under the reference's environment is env_0(r) for a mirror (r the
+  reflected direction) and a function of n for the matte sphere; the lookup from the
+  reference view alone, on the hull of the masks (and on the exact normals), must be closer
+  than colour transfer, and leave the reference view and the background alone."""
+  views = _sphere_views(24)
+  if material == "mirror":
+    shade = lambda k, n, d: _env(k, d - 2 * np.sum(d * n, -1, keepdims=True) * n)
+  else:  # a matte surface: its colour a function of the normal alone, under each light
+    shade = lambda k, n, d: 0.2 + 0.7 * _env(k, n)
+  images = [np.where(h[..., None], shade(k, n, d), 0.0) for k, (_, _, _, h, n, d) in enumerate(views)]
+  targets = np.stack([np.where(h[..., None], shade(0, n, d), 0.0) for (_, _, _, h, n, d) in views])
+  _write_scene(tmp_path / "s", views, images)
+  masks = np.stack([c for (_, _, c, _, _, _) in views]).astype(np.float64)
+  colors = baselines.color_transfer(np.stack(images), masks, 0)
+  geometry = lookup.view_geometry(tmp_path / "s", SIZE)
+  assert geometry is not None
+  normals, directions, hit = geometry
+  exact = np.stack([n for (_, _, _, _, n, _) in views])
+  for name, n in (("hull", normals), ("exact", exact)):
+    out = lookup.reference_lookup(colors, masks, n, directions, hit, 0)
+    assert np.isfinite(out).all() and out.min() >= 0 and out.max() <= 1
+    np.testing.assert_array_equal(out[0], colors[0])  # the reference as it is
+    np.testing.assert_array_equal(out[masks == 0], colors[masks == 0])  # the background
+    gains = []
+    for v in range(1, len(views)):
+      where = _interior(masks[v] > 0.999) & hit[v]
+      gains.append(_psnr(out[v], targets[v], where) - _psnr(colors[v], targets[v], where))
+    assert np.median(gains) > MIN_MEDIAN_GAIN[material, name], (name, np.round(gains, 2))
+    if material == "mirror":
+      assert min(gains) > 0, (name, np.round(gains, 2))
+
+
+def test_lookup_keeps_views_it_cannot_read_and_survives_degenerate_geometry():
+  """No hull hit, zero-length normals, an empty reference: colours come back, finite."""
+  rng = np.random.default_rng(0)
+  colors = rng.random((3, 8, 8, 3))
+  masks = np.ones((3, 8, 8))
+  normals = np.zeros((3, 8, 8, 3))  # zero-length: no direction to read
+  directions = np.tile(np.array([0.0, 0.0, -1.0]), (3, 8, 8, 1))
+  hit = np.zeros((3, 8, 8), bool)
+  np.testing.assert_array_equal(lookup.reference_lookup(colors, masks, normals, directions, hit, 0), colors)
+  hit[:] = True  # claimed hits with zero normals: weights underflow, nothing is NaN
+  out = lookup.reference_lookup(colors, masks, normals, directions, hit, 1)
+  assert np.isfinite(out).all()
+  empty_ref = masks.copy()
+  empty_ref[2] = 0
+  np.testing.assert_array_equal(lookup.reference_lookup(colors, empty_ref, normals, directions, hit, 2), colors)
+
+
+def test_scene_lookup_caches_and_a_scene_without_masks_gets_colour_transfer(tmp_path):
+  import os
+  from eval.scene import load_scene
+  from relight import data as data_lib
+  import relight_tiny
+  relight_tiny.write_toy_dataset(tmp_path / "ds", num_scenes=1, num_train=5, size=16)
+  (tmp_path / "ds" / "scenes" / "toy_000").rename(tmp_path / "s")
+  arrays = data_lib.load_scene_arrays(tmp_path / "s", 16)
+  first = lookup.scene_lookup(tmp_path / "s", arrays.inputs, arrays.masks, 0, cache_dir=tmp_path / "c")
+  transfer = data_lib.color_transferred(arrays.inputs, arrays.masks, 0)
+  assert np.abs(first[1:] - transfer[1:]).max() > 1e-2  # it read the reference
+  np.testing.assert_array_equal(first[0], arrays.inputs[0])
+  (cached,) = list((tmp_path / "c").iterdir())
+  np.save(cached, np.zeros_like(first))  # what the cache holds is what comes back
+  again = lambda: lookup.scene_lookup(tmp_path / "s", arrays.inputs, arrays.masks, 0, cache_dir=tmp_path / "c")
+  assert not again().any()
+  scene_file = tmp_path / "s" / "scene.json"
+  os.utime(scene_file, ns=(scene_file.stat().st_atime_ns, scene_file.stat().st_mtime_ns + 10**9))
+  np.testing.assert_allclose(again(), first, atol=1e-6)  # a changed scene is looked up again
+  np.testing.assert_allclose(data_lib.load_scene_arrays(tmp_path / "s", 16, reference_lookup=True).lookup,
+                             first, atol=1e-6)
+  scene = load_scene(tmp_path / "s")
+  for frame in scene.frames:
+    frame.mask = None  # no masks: no hull, so colour transfer alone
+  save_scene(scene)
+  np.testing.assert_allclose(lookup.scene_lookup(tmp_path / "s", arrays.inputs, np.ones(arrays.masks.shape), 0),
+                             data_lib.color_transferred(arrays.inputs, np.ones(arrays.masks.shape), 0), atol=1e-6)
+
+
+def test_a_model_trained_on_the_lookup_records_it_and_the_cli_conditions_on_it(tiny_dataset, tmp_path, capsys):
+  """A tiny run with train.reference_lookup_inputs: each scene is looked up once (its cache
+  file), held-out scoring logs the lookup's PSNR beside the baselines, the export records it,
+  and relighting a scene with the export conditions on the scene's lookup."""
+  import csv
+  import json
+  import relight_tiny
+  from relight import cli, data as data_lib, train
+  run = dict(relight_tiny.TINY_RUN, stages=[{"frames": 2, "steps": 2, "lr": relight_tiny.TINY_LR}],
+             vae_stage={"steps": 1, "lr": relight_tiny.TINY_LR, "frames": 2})
+  out = tmp_path / "run"
+  result = train.train(out, dataset=tiny_dataset, num_devices=1, reference_lookup_inputs=True,
+                       heldout=tiny_dataset, heldout_every=1, heldout_frames=3, heldout_scenes=2, **run)
+  assert result["step"] == 3
+  assert len(list((out / "lookup_cache").iterdir())) == len(data_lib.dataset_scene_paths(tiny_dataset))
+  with (out / "heldout.csv").open() as f:
+    rows = list(csv.DictReader(f))
+  assert rows and all(np.isfinite(float(r["reference_lookup_psnr"])) for r in rows)
+  export = cli.export(out, tmp_path / "export", steps=1, guidance=1.0)
+  assert json.loads((export / cli.EXPORT_FILE).read_text())["reference_lookup_inputs"] is True
+  model = cli.load_model(export)
+  scene = data_lib.dataset_scene_paths(tiny_dataset)[0]
+  arrays = data_lib.load_scene_arrays(scene, model.image_size, reference_lookup=True)
+  with pytest.raises(ValueError, match="reference lookup"):
+    cli.relight_views(model, arrays.inputs, arrays.camera_to_world, arrays.intrinsics, 0, 3, steps=1,
+                      guidance=1.0, sampler="ddim", masks=arrays.masks)
+  relit = cli.relight_views(model, arrays.inputs, arrays.camera_to_world, arrays.intrinsics, 0, 3, steps=1,
+                            guidance=1.0, sampler="ddim", masks=arrays.masks, lookup=arrays.lookup)
+  cli.relight_scene(export, scene, tmp_path / "relit", group_size=3, progress=False)
+  from eval.scene import load_scene, load_split
+  written = load_split(load_scene(tmp_path / "relit"), "train", color_space="srgb").images
+  for v, image in relit.items():  # the CLI looked the scene up as the data path does
+    np.testing.assert_allclose(written[v], np.clip((image + 1) / 2, 0, 1), atol=1.5 / 255)
