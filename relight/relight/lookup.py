@@ -10,8 +10,9 @@ seen from the view, with no learning, so new lights cost it nothing.
 
 Held-out set of bench/bench_relight_quality.py (2026-12-24, hull normals from 9 masks, kappa
 20): 19.84 dB against colour transfer's 17.94 (standard 21.62 / 19.52, mirrors 18.07 / 16.35);
-the normal lookup alone 18.92, the reflected-direction lookup alone 19.59 (docs/relight_train.md,
-"Reference lookup").
+the normal lookup alone 18.92, the reflected-direction lookup alone 19.59; with half the view's
+detail added back (DETAIL_GAIN) 19.90 dB / SSIM 0.737 / LPIPS 0.095 against colour transfer's
+17.94 / 0.693 / 0.103 (docs/relight_train.md, "Reference lookup").
 
 Where the reference sees no similar direction (kernel weight small against `prior_weight`),
 the view keeps its colour-transferred colours; pixels the hull misses keep them too. The
