@@ -103,6 +103,19 @@ def gaussian_blur_matrix(size, sigma, truncate=4.0):
   return jnp.where(jnp.abs(dist) <= radius, kernel[jnp.clip(dist + radius, 0, 2 * radius)], 0.0)
 
 
+def masked_blur(images, masks, sigma):
+  """Gaussian blur of `sigma` pixels of images [..., H, W, C] over the masks [..., H, W] (coverage
+  in [0, 1]) only, normalised by the mask's own blur, so the background neither leaks in nor dims
+  the border. -> [..., H, W, C] float32."""
+  images = jnp.asarray(images, jnp.float32)
+  w = jnp.clip(jnp.asarray(masks, jnp.float32), 0.0, 1.0)[..., None]
+  rows = gaussian_blur_matrix(images.shape[-3], sigma)
+  cols = gaussian_blur_matrix(images.shape[-2], sigma)
+  blur = lambda x: jnp.einsum("ij,...jkc,lk->...ilc", rows, x, cols)
+  # Where the blurred mask is ~0 the coverage w is 0 too (w <= its own blur's support).
+  return blur(w * images) / jnp.maximum(blur(w), 1e-6)
+
+
 def low_passed_change(relit, conditioning, masks, sigma):
   """The relit images with the change the model made to its conditioning images low-passed
   inside the object: cond + blur_mask(relit - cond), a Gaussian of `sigma` pixels normalised
@@ -123,10 +136,5 @@ def low_passed_change(relit, conditioning, masks, sigma):
     return relit
   cond = jnp.asarray(conditioning, jnp.float32)
   w = jnp.clip(jnp.asarray(masks, jnp.float32), 0.0, 1.0)[..., None]
-  rows = gaussian_blur_matrix(relit.shape[-3], sigma)
-  cols = gaussian_blur_matrix(relit.shape[-2], sigma)
-  blur = lambda x: jnp.einsum("ij,...jkc,lk->...ilc", rows, x, cols)
   change = relit - cond
-  # Where the blurred mask is ~0 the coverage w is 0 too (w <= its own blur's support).
-  smooth = blur(w * change) / jnp.maximum(blur(w), 1e-6)
-  return cond + w * smooth + (1.0 - w) * change
+  return cond + w * masked_blur(change, masks, sigma) + (1.0 - w) * change

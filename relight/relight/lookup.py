@@ -91,17 +91,6 @@ def _kernel_mean(queries, keys, values, kappa):
   return np.concatenate(means), np.concatenate(weights)
 
 
-def masked_blur(images, masks, sigma):
-  """Gaussian blur of images [V, S, S, C] over the masks [V, S, S] only (normalised by the
-  blurred mask, so the background neither leaks in nor dims the border)."""
-  from relight.conditioning import gaussian_blur_matrix
-  rows = np.asarray(gaussian_blur_matrix(images.shape[1], sigma), np.float64)
-  cols = np.asarray(gaussian_blur_matrix(images.shape[2], sigma), np.float64)
-  blur = lambda x: np.einsum("ij,vjkc,lk->vilc", rows, x, cols)
-  w = masks[..., None]
-  return blur(w * images) / np.maximum(blur(w), 1e-6)
-
-
 def reference_lookup(colors, masks, normals, directions, hit, reference: int, kappa: float = KAPPA,
                      prior_weight: float = PRIOR_WEIGHT, detail_sigma: float = DETAIL_SIGMA_PX,
                      detail_gain: float = DETAIL_GAIN):
@@ -127,7 +116,9 @@ def reference_lookup(colors, masks, normals, directions, hit, reference: int, ka
   others = np.arange(len(colors)) != reference
   detail = np.zeros_like(colors)
   if detail_gain > 0 and others.any():
-    detail[others] = detail_gain * (colors[others] - masked_blur(colors[others], masks[others], detail_sigma))
+    from relight.conditioning import masked_blur
+    detail[others] = detail_gain * (colors[others] - np.asarray(masked_blur(colors[others], masks[others],
+                                                                            detail_sigma), np.float64))
   for v in range(len(colors)):
     if v == reference:
       continue
@@ -160,14 +151,14 @@ def _cache_file(cache_dir, scene_root: Path, image_size: int) -> Path:
 
 def scene_lookup(scene_root, inputs, masks, reference: int, *, cache_dir=None):
   """The conditioning images of a scene's training views: each view colour-transferred to the
-  reference (relight.baselines.color_transfer), then read from the reference through the hull
+  reference (relight.data.color_transferred), then read from the reference through the hull
   (reference_lookup). inputs [V, S, S, 3] in [-1, 1] at the model's size S, masks [V, S, S].
   -> [V, S, S, 3] float32 in [-1, 1]. A scene without masks (no hull) gets colour transfer only.
 
   cache_dir: where results are kept between calls (a training run's folder: each scene is
   looked up once, not once an epoch); None computes every time.
   """
-  from relight import baselines
+  from relight import data as data_lib
   scene_root = Path(scene_root)
   size = int(np.shape(inputs)[1])
   path = _cache_file(cache_dir, scene_root, size) if cache_dir is not None else None
@@ -178,7 +169,7 @@ def scene_lookup(scene_root, inputs, masks, reference: int, *, cache_dir=None):
         return cached
     except (OSError, ValueError):
       pass  # a damaged cache file is computed again and replaced
-  colors = baselines.color_transfer(np.clip((np.asarray(inputs) + 1) / 2, 0, 1), masks, reference)
+  colors = (data_lib.color_transferred(np.asarray(inputs), masks, reference).astype(np.float64) + 1.0) / 2.0
   geometry = view_geometry(scene_root, size)
   looked_up = colors if geometry is None else reference_lookup(colors, masks, *geometry, reference)
   out = (looked_up * 2.0 - 1.0).astype(np.float32)
@@ -210,8 +201,7 @@ def main(argv=None) -> int:
     from relight import data as data_lib
     paths = [s for d in a.dataset for s in data_lib.dataset_scene_paths(d)][a.shard::a.num_shards]
     for path in tqdm(paths, desc=f"reference lookup shard {a.shard}/{a.num_shards}"):
-      arrays = data_lib.load_scene_arrays(path, a.image_size)
-      scene_lookup(path, arrays.inputs, arrays.masks, arrays.reference_index, cache_dir=a.cache)
+      data_lib.load_scene_arrays(path, a.image_size, reference_lookup=True, lookup_cache=a.cache)
     return 0
   return run_cli(run)
 
