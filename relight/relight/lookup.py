@@ -136,6 +136,16 @@ def reference_lookup(colors, masks, normals, directions, hit, reference: int, ka
 
 
 CACHE_VERSION = 2
+# Written first into a cache folder: a folder holding other files than ours is refused, never written into.
+CACHE_MARKER = "relight_lookup_cache.json"
+
+
+def claim_cache(cache_dir) -> Path:
+  """The cache folder, made and marked as ours; an existing folder of someone else's files is an
+  InputError naming it (eval.atomic.claim_output_dir)."""
+  from eval.atomic import claim_output_dir
+  return claim_output_dir(cache_dir, CACHE_MARKER, marker_data={"command": "relight.lookup"},
+                          overwrite_does="write lookup files into it")
 
 
 def _cache_file(cache_dir, scene_root: Path, image_size: int) -> Path:
@@ -174,7 +184,7 @@ def scene_lookup(scene_root, inputs, masks, reference: int, *, cache_dir=None):
   looked_up = colors if geometry is None else reference_lookup(colors, masks, *geometry, reference)
   out = (looked_up * 2.0 - 1.0).astype(np.float32)
   if path is not None:
-    path.parent.mkdir(parents=True, exist_ok=True)
+    claim_cache(path.parent)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as f:
       np.save(f, out)
@@ -200,6 +210,7 @@ def main(argv=None) -> int:
     from tqdm import tqdm
     from relight import data as data_lib
     paths = [s for d in a.dataset for s in data_lib.dataset_scene_paths(d)][a.shard::a.num_shards]
+    claim_cache(a.cache)  # before any work: a folder of someone else's files is refused
     for path in tqdm(paths, desc=f"reference lookup shard {a.shard}/{a.num_shards}"):
       data_lib.load_scene_arrays(path, a.image_size, reference_lookup=True, lookup_cache=a.cache)
     return 0

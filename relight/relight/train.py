@@ -643,6 +643,9 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
   # New, empty, or a run of this trainer (resumed); never someone else's files. Every process
   # checks before any writes (they all see the same folder then), process 0 marks it after.
   check_output_dir(out, RUN_MARKERS, overwrite, overwrite_does="write into it")
+  if reference_lookup_inputs and lookup_cache is not None:  # the default one lies inside the run folder
+    from relight import lookup as lookup_lib
+    check_output_dir(lookup_cache, lookup_lib.CACHE_MARKER, overwrite_does="write lookup files into it")
   if jax.process_count() > 1:
     from jax.experimental import multihost_utils  # noqa: PLC0415
     multihost_utils.sync_global_devices("relight.train: run folder checked")

@@ -152,7 +152,7 @@ def test_scene_lookup_caches_and_a_scene_without_masks_gets_colour_transfer(tmp_
   transfer = data_lib.color_transferred(arrays.inputs, arrays.masks, 0)
   assert np.abs(first[1:] - transfer[1:]).max() > 1e-2  # it read the reference
   np.testing.assert_array_equal(first[0], arrays.inputs[0])
-  (cached,) = list((tmp_path / "c").iterdir())
+  (cached,) = list((tmp_path / "c").glob("*.npy"))
   np.save(cached, np.zeros_like(first))  # what the cache holds is what comes back
   again = lambda: lookup.scene_lookup(tmp_path / "s", arrays.inputs, arrays.masks, 0, cache_dir=tmp_path / "c")
   assert not again().any()
@@ -183,7 +183,7 @@ def test_a_model_trained_on_the_lookup_records_it_and_the_cli_conditions_on_it(t
   result = train.train(out, dataset=tiny_dataset, num_devices=1, reference_lookup_inputs=True,
                        heldout=tiny_dataset, heldout_every=1, heldout_frames=3, heldout_scenes=2, **run)
   assert result["step"] == 3
-  assert len(list((out / "lookup_cache").iterdir())) == len(data_lib.dataset_scene_paths(tiny_dataset))
+  assert len(list((out / "lookup_cache").glob("*.npy"))) == len(data_lib.dataset_scene_paths(tiny_dataset))
   with (out / "heldout.csv").open() as f:
     rows = list(csv.DictReader(f))
   assert rows and all(np.isfinite(float(r["reference_lookup_psnr"])) for r in rows)
@@ -202,3 +202,28 @@ def test_a_model_trained_on_the_lookup_records_it_and_the_cli_conditions_on_it(t
   written = load_split(load_scene(tmp_path / "relit"), "train", color_space="srgb").images
   for v, image in relit.items():  # the CLI looked the scene up as the data path does
     np.testing.assert_allclose(written[v], np.clip((image + 1) / 2, 0, 1), atol=1.5 / 255)
+
+
+def test_a_cache_folder_of_someone_elses_files_is_refused(tmp_path, capsys):
+  """scene_lookup, `python -m relight.lookup` and the trainer never write lookup files into a folder
+  holding files they did not write (InputError / exit 2, the file untouched)."""
+  import relight_tiny
+  from relight import data as data_lib, train
+  from eval.errors import InputError
+  ds = relight_tiny.write_toy_dataset(tmp_path / "ds", num_scenes=1, num_train=3, size=16)
+  theirs = tmp_path / "theirs"
+  theirs.mkdir()
+  (theirs / "notes.txt").write_text("mine")
+  arrays = data_lib.load_scene_arrays(data_lib.dataset_scene_paths(ds)[0], 16)
+  with pytest.raises(InputError, match="theirs"):
+    lookup.scene_lookup(data_lib.dataset_scene_paths(ds)[0], arrays.inputs, arrays.masks, 0, cache_dir=theirs)
+  assert lookup.main(["--dataset", str(ds), "--image-size", "16", "--cache", str(theirs)]) == 2
+  assert "theirs" in capsys.readouterr().err
+  with pytest.raises(InputError, match="theirs"):
+    train.train(tmp_path / "run", dataset=ds, num_devices=1, reference_lookup_inputs=True, lookup_cache=theirs,
+                **relight_tiny.TINY_RUN)
+  assert sorted(p.name for p in theirs.iterdir()) == ["notes.txt"] and (theirs / "notes.txt").read_text() == "mine"
+  assert not (tmp_path / "run").exists()
+  ours = lookup.main(["--dataset", str(ds), "--image-size", "16", "--cache", str(tmp_path / "ours")])
+  assert ours == 0 and (tmp_path / "ours" / lookup.CACHE_MARKER).exists()
+  assert lookup.main(["--dataset", str(ds), "--image-size", "16", "--cache", str(tmp_path / "ours")]) == 0
