@@ -19,7 +19,10 @@ PSNR/SSIM/LPIPS at the model's resolution, next to
   * two oracles that read relit_gt (not baselines; they say what limits colour transfer):
     the best per-view affine colour map, and a gain per 8 x 8 pixel block,
 and the model relighting groups of N = 1, 2, 4, 8 views jointly (each group is the
-reference plus N views; parameters do not depend on N), then the sampler steps and
+reference plus N views; parameters do not depend on N). A group is relit as if its views were
+all the model had: a model conditioned on the reference lookup gets the lookup on the hull of
+the group's own masks, printed beside it as "reference lookup, group hulls" (--scene-hull: the
+hull of all the scene's views at every N, the "reference lookup (no model)" row). Then the sampler steps and
 guidance scales at the largest N with their seconds (error against run time), and with
 --change-blur-px the largest N with each view's change over its conditioning image low-passed
 inside the mask (relight.conditioning.low_passed_change) by each sigma.
@@ -65,7 +68,7 @@ def load_heldout(dataset: Path, image_size: int) -> list[dict]:
   for path in data_lib.dataset_scene_paths(dataset):
     arrays = data_lib.load_scene_arrays(path, image_size, reference_lookup=True)
     scene = load_scene(path, check_files=False)
-    scenes.append({"name": path.name, "class": scene.material_class, "inputs": arrays.inputs,
+    scenes.append({"name": path.name, "root": path, "class": scene.material_class, "inputs": arrays.inputs,
                    "targets": arrays.targets, "c2w": arrays.camera_to_world, "K": arrays.intrinsics,
                    "ref": arrays.reference_index, "masks": arrays.masks, "lookup": arrays.lookup})
   return scenes
@@ -115,14 +118,23 @@ def composed_ceiling(model, scenes: list[dict], conditioning_inputs: list[np.nda
   return out
 
 
+def group_lookups(scenes, group_size: int) -> list[np.ndarray]:
+  """Per scene [V, S, S, 3]: each view looked up with its group only, on the hull of the group's
+  masks (relight.lookup.group_lookups): what the model relighting that group is given."""
+  from relight import lookup as lookup_lib
+  return [lookup_lib.group_lookups(s["root"], s["inputs"], s["masks"], s["ref"], group_size) for s in scenes]
+
+
 def relight_all(model, scenes, group_size, steps, guidance, sampler,
-                change_blur_px=None) -> tuple[list[np.ndarray], float]:
+                change_blur_px=None, lookups=None) -> tuple[list[np.ndarray], float]:
+  """lookups: per scene, the conditioning lookups (None: the scene-hull ones, s["lookup"])."""
   from relight import cli as relight_cli
   preds, t0 = [], time.perf_counter()
-  for s in scenes:
+  for i, s in enumerate(scenes):
     relit = relight_cli.relight_views(model, s["inputs"], s["c2w"], s["K"], s["ref"], group_size,
                                       steps=steps, guidance=guidance, sampler=sampler, masks=s["masks"],
-                                      change_blur_px=change_blur_px, lookup=s["lookup"])
+                                      change_blur_px=change_blur_px,
+                                      lookup=s["lookup"] if lookups is None else lookups[i])
     pred = s["inputs"].copy()  # the reference keeps its pixels (and is not scored)
     for v, img in relit.items():
       pred[v] = img
@@ -143,6 +155,8 @@ def main(argv=None) -> int:
   p.add_argument("--change-blur-px", type=float_at_least(0), nargs="+", default=[],
                  help="also score N = max with each view's change low-passed by these sigmas (pixels)")
   p.add_argument("--out", type=Path, default=ROOT / "runs" / "bench_relight_quality")
+  p.add_argument("--scene-hull", action="store_true",
+                 help="every group's lookup reads the hull of all the scene's views (default: of the group's own)")
   p.add_argument("--quick", action="store_true", help="N = 1 and 8 only, the default steps only")
   p.add_argument("--overwrite", action="store_true", help="write into an existing --out that is not this bench's folder")
   a = p.parse_args(argv)
@@ -194,22 +208,31 @@ def main(argv=None) -> int:
   add("oracle: 8 px gain from gt", "-", "-", "-",
       [baselines.oracle_gain(to_unit(t), to_unit(s["targets"]), s["masks"], 8) * 2 - 1
        for t, s in zip(transfer, scenes)], 0.0)
+  # Each group of N views is relit as if they were all the model had: its lookup reads the hull
+  # of the group's masks alone (--scene-hull: every view's, the same at every N).
+  uses_lookup = bool(model.record.get("reference_lookup_inputs"))
+  lookups = {}
   for n in a.group_sizes:
-    preds, seconds = relight_all(model, scenes, n + 1, steps_list[0], guidance_list[0], a.sampler)
+    if uses_lookup and not a.scene_hull:
+      t0 = time.perf_counter()
+      lookups[n] = group_lookups(scenes, n + 1)
+      add("reference lookup, group hulls", n, "-", "-", lookups[n], time.perf_counter() - t0)
+    preds, seconds = relight_all(model, scenes, n + 1, steps_list[0], guidance_list[0], a.sampler,
+                                 lookups=lookups.get(n))
     add("model", n, steps_list[0], guidance_list[0], preds, seconds)
   n = max(a.group_sizes)
   for steps in steps_list:
     for guidance in guidance_list:
       if (steps, guidance) != (steps_list[0], guidance_list[0]):
-        preds, seconds = relight_all(model, scenes, n + 1, steps, guidance, a.sampler)
+        preds, seconds = relight_all(model, scenes, n + 1, steps, guidance, a.sampler, lookups=lookups.get(n))
         add("model", n, steps, guidance, preds, seconds)
   for sigma in a.change_blur_px:
-    preds, seconds = relight_all(model, scenes, n + 1, steps_list[0], guidance_list[0], a.sampler, sigma)
+    preds, seconds = relight_all(model, scenes, n + 1, steps_list[0], guidance_list[0], a.sampler, sigma,
+                                 lookups=lookups.get(n))
     add(f"model, change low-passed {sigma:g} px", n, steps_list[0], guidance_list[0], preds, seconds)
 
   by_method = {r["method"]: r for r in rows}
   ident, transfer_row = by_method["identity (no relighting)"], by_method["colour transfer"]
-  lookup_row = by_method["reference lookup (no model)"]
   print(f"\n== relit non-reference views vs relit_gt: {heldout} ({len(scenes)} scenes: "
         f"{sum(s['class'] == 'standard' for s in scenes)} standard, {sum(s['class'] == 'shiny' for s in scenes)} shiny; "
         f"{model.image_size} px; checkpoint {a.checkpoint}, sampler {a.sampler})")
@@ -222,6 +245,9 @@ def main(argv=None) -> int:
                  f"| {r['seconds']:7.1f} |")
   print("\n".join(lines))
   best = max((r for r in rows if r["method"].startswith("model")), key=lambda r: r["psnr"])
+  # The lookup the best row was conditioned on: its group hulls' at its N, or the scene hull's.
+  lookup_row = next((r for r in rows if r["method"] == "reference lookup, group hulls" and r["N"] == best["N"]),
+                    by_method["reference lookup (no model)"])
   vae = by_method["VAE ceiling (relit_gt round trip)"]
   checks = [
       (f"PSNR >= 20 dB ({best['psnr']:.2f})", best["psnr"] >= 20),

@@ -140,11 +140,30 @@ def _check_trainable(scene: scene_lib.Scene, train: scene_lib.SplitData) -> None
         raise InputError(where, f"mask of training frame {name!r} is all zero (no object pixels)")
 
 
+def _subset_split(scene, split: scene_lib.SplitData, views) -> scene_lib.SplitData:
+  """The split's frames `views` (indices, the reference among them), in that order."""
+  views = [int(v) for v in views]
+  where = scene.root / scene_lib.SCENE_FILE
+  if not views or len(set(views)) != len(views) or not all(0 <= v < len(split.names) for v in views):
+    raise InputError(where, f"train_views {views}: distinct indices of the {len(split.names)} training frames asked for")
+  if split.reference_index not in views:
+    raise InputError(where, f"train_views {views} leave out the reference frame {split.reference_index}")
+  pick = lambda x: None if x is None else x[views]
+  return dataclasses.replace(split, names=[split.names[v] for v in views], images=split.images[views],
+                             masks=pick(split.masks), camera_to_world=split.camera_to_world[views],
+                             intrinsics=split.intrinsics[views],
+                             illumination_ids=[split.illumination_ids[v] for v in views],
+                             reference_index=views.index(split.reference_index),
+                             paths=[split.paths[v] for v in views])
+
+
 class SceneData:
   """Train and test rays of a scene; see the module docstring."""
 
   def __init__(self, scene_dir, config: DataConfig | None = None, *, bounded: bool | None = None,
-               load_test: bool = True, hull_cache=None):
+               load_test: bool = True, hull_cache=None, train_views=None):
+    """train_views: indices of the training frames to keep (the reference among them), or None
+    for all; the hull, the rays and the images are those views' only."""
     self.config = config or DataConfig()
     self.hull_cache = Path(hull_cache) if hull_cache is not None else None
     self._hull_grids = None  # (occupancy, grown), made once
@@ -156,6 +175,8 @@ class SceneData:
     self.center, self.radius = bounding_sphere(self.scene)
     train = scene_lib.load_split(self.scene, "train", image_set=self.config.image_set,
                                  color_space=self.config.color_space, background=self.config.background)
+    if train_views is not None:
+      train = _subset_split(self.scene, train, train_views)
     _check_trainable(self.scene, train)
     self.has_masks = train.masks is not None
     self.bounded = self.has_masks if bounded is None else bounded

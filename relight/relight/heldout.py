@@ -35,15 +35,15 @@ class HeldoutGroups:
 def load_groups(dataset, *, frames: int, image_size: int, max_scenes: int | None = None,
                 reference_lookup: bool = False, lookup_cache=None) -> HeldoutGroups:
   """The first group (reference + next frames - 1 views) of each held-out scene; with
-  `reference_lookup`, also their reference lookup (relight.lookup, over the whole scene)."""
+  `reference_lookup`, also their reference lookup on the hull of the group's own masks
+  (relight.lookup.scene_lookup's views: the group is all the model is given)."""
   paths = [p for d in (dataset if isinstance(dataset, (list, tuple)) else [dataset])
            for p in data_lib.dataset_scene_paths(d)][:max_scenes]
-  keys = ("inputs", "targets", "masks", "camera_to_world", "intrinsics") + (("lookup",) if reference_lookup else ())
-  rows = {k: [] for k in keys}
+  keys = ("inputs", "targets", "masks", "camera_to_world", "intrinsics")
+  rows = {k: [] for k in keys + (("lookup",) if reference_lookup else ())}
   names, classes = [], []
   for path in paths:
-    arrays = data_lib.load_scene_arrays(path, image_size, reference_lookup=reference_lookup,
-                                        lookup_cache=lookup_cache)
+    arrays = data_lib.load_scene_arrays(path, image_size)
     scene = load_scene(path, check_files=False)
     others = [v for v in range(len(arrays.inputs)) if v != arrays.reference_index]
     views = [arrays.reference_index] + others[:frames - 1]
@@ -51,6 +51,10 @@ def load_groups(dataset, *, frames: int, image_size: int, max_scenes: int | None
       raise ValueError(f"{path}: {len(views)} training views, a group of {frames} needs more")
     for k in keys:
       rows[k].append(getattr(arrays, k)[views])
+    if reference_lookup:
+      from relight import lookup as lookup_lib
+      rows["lookup"].append(lookup_lib.scene_lookup(path, arrays.inputs[views], arrays.masks[views],
+                                                    arrays.reference_index, cache_dir=lookup_cache, views=views))
     names.append(scene.root.name)
     classes.append(scene.material_class)
   return HeldoutGroups(**{k: np.stack(v) for k, v in rows.items()}, names=names, material_classes=classes)

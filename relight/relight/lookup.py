@@ -43,10 +43,12 @@ MAX_KEYS = 4096  # reference pixels read at most (a 512 px reference is subsampl
 QUERY_CHUNK = 8192
 
 
-def view_geometry(scene, image_size: int):
+def view_geometry(scene, image_size: int, views=None):
   """(normals, directions, hit) of every training view at `image_size`, or None without masks.
 
-  scene: an eval.scene.Scene or its folder. normals, directions [V, S, S, 3] unit (world
+  scene: an eval.scene.Scene or its folder. views: training-view indices (the reference among
+  them) whose masks alone carve the hull, and whose geometry comes back in that order; None: all.
+  normals, directions [V, S, S, 3] unit (world
   space; the hull's outward normal where the pixel's ray enters it), hit [V, S, S] bool (the
   ray enters the hull and has a normal). Pixel blocks of a larger scene are averaged.
   """
@@ -56,7 +58,7 @@ def view_geometry(scene, image_size: int):
   quiet.setLevel(logging.ERROR)  # the empty-space message is the reconstruction's, not ours
   try:
     folder = scene if isinstance(scene, (str, Path)) else scene.root
-    data = nerf_data.SceneData(folder, nerf_data.DataConfig(), load_test=False)
+    data = nerf_data.SceneData(folder, nerf_data.DataConfig(), load_test=False, train_views=views)
     if data.hull is None:
       return None
     data.set_hull_normals(True)
@@ -148,30 +150,38 @@ def claim_cache(cache_dir) -> Path:
                           overwrite_does="write lookup files into it")
 
 
-def _cache_file(cache_dir, scene_root: Path, image_size: int) -> Path:
-  """One file per (scene, size, lookup settings); the scene file's size and mtime are in the key,
-  so a re-rendered scene is looked up again."""
+def _cache_file(cache_dir, scene_root: Path, image_size: int, views=None) -> Path:
+  """One file per (scene, size, views, lookup settings); the scene file's size and mtime are in
+  the key, so a re-rendered scene is looked up again."""
   import hashlib
   stat = (scene_root / "scene.json").stat()
   key = json.dumps([str(scene_root.resolve()), image_size, KAPPA, PRIOR_WEIGHT, MAX_KEYS, DETAIL_SIGMA_PX,
                     DETAIL_GAIN, CACHE_VERSION,
-                    stat.st_size, stat.st_mtime_ns])
+                    stat.st_size, stat.st_mtime_ns] + ([] if views is None else [[int(v) for v in views]]))
   return Path(cache_dir) / f"{scene_root.name}-{hashlib.sha1(key.encode()).hexdigest()[:16]}.npy"
 
 
-def scene_lookup(scene_root, inputs, masks, reference: int, *, cache_dir=None):
+def scene_lookup(scene_root, inputs, masks, reference: int, *, cache_dir=None, views=None):
   """The conditioning images of a scene's training views: each view colour-transferred to the
   reference (relight.data.color_transferred), then read from the reference through the hull
   (reference_lookup). inputs [V, S, S, 3] in [-1, 1] at the model's size S, masks [V, S, S].
   -> [V, S, S, 3] float32 in [-1, 1]. A scene without masks (no hull) gets colour transfer only.
 
+  views: the training-view indices (`reference` among them) that are looked up together, on the
+  hull of their masks alone: inputs and masks are then those views', in that order, and
+  `reference` indexes the scene's views. None: every view, on the hull of all.
   cache_dir: where results are kept between calls (a training run's folder: each scene is
   looked up once, not once an epoch); None computes every time.
   """
   from relight import data as data_lib
   scene_root = Path(scene_root)
   size = int(np.shape(inputs)[1])
-  path = _cache_file(cache_dir, scene_root, size) if cache_dir is not None else None
+  if views is not None:
+    views = [int(v) for v in views]
+    if len(views) != len(inputs) or reference not in views:
+      raise ValueError(f"views {views}: one index per input view ({len(inputs)}), the reference {reference} among them")
+  local_reference = reference if views is None else views.index(reference)
+  path = _cache_file(cache_dir, scene_root, size, views) if cache_dir is not None else None
   if path is not None and path.exists():
     try:
       cached = np.load(path)
@@ -179,9 +189,9 @@ def scene_lookup(scene_root, inputs, masks, reference: int, *, cache_dir=None):
         return cached
     except (OSError, ValueError):
       pass  # a damaged cache file is computed again and replaced
-  colors = (data_lib.color_transferred(np.asarray(inputs), masks, reference).astype(np.float64) + 1.0) / 2.0
-  geometry = view_geometry(scene_root, size)
-  looked_up = colors if geometry is None else reference_lookup(colors, masks, *geometry, reference)
+  colors = (data_lib.color_transferred(np.asarray(inputs), masks, local_reference).astype(np.float64) + 1.0) / 2.0
+  geometry = view_geometry(scene_root, size, views)
+  looked_up = colors if geometry is None else reference_lookup(colors, masks, *geometry, local_reference)
   out = (looked_up * 2.0 - 1.0).astype(np.float32)
   if path is not None:
     claim_cache(path.parent)
@@ -189,6 +199,19 @@ def scene_lookup(scene_root, inputs, masks, reference: int, *, cache_dir=None):
     with open(tmp, "wb") as f:
       np.save(f, out)
     os.replace(tmp, path)
+  return out
+
+
+def group_lookups(scene_root, inputs, masks, reference: int, group_size: int, *, cache_dir=None):
+  """Every view looked up with its relighting group only (relight.cli.relight_groups: the
+  reference and up to group_size - 1 others), on the hull of that group's masks: what a model
+  given just those views has. inputs [V, S, S, 3] in [-1, 1], masks [V, S, S] -> [V, S, S, 3]
+  float32 in [-1, 1] (the reference as scene_lookup gives it)."""
+  from relight.cli import relight_groups
+  inputs, masks = np.asarray(inputs), np.asarray(masks)
+  out = np.empty(inputs.shape, np.float32)
+  for group in relight_groups(len(inputs), reference, group_size):
+    out[group] = scene_lookup(scene_root, inputs[group], masks[group], reference, cache_dir=cache_dir, views=group)
   return out
 
 

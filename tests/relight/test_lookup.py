@@ -169,6 +169,51 @@ def test_scene_lookup_caches_and_a_scene_without_masks_gets_colour_transfer(tmp_
                              data_lib.color_transferred(arrays.inputs, np.ones(arrays.masks.shape), 0), atol=1e-6)
 
 
+def _angle_deg(a, b):
+  return np.degrees(np.arccos(np.clip(np.sum(a * b, -1), -1.0, 1.0)))
+
+
+def test_a_group_is_looked_up_on_the_hull_of_its_own_masks(tmp_path):
+  """view_geometry / scene_lookup with `views` carve the hull of those views' masks only: on a
+  sphere the hull's normals of one view come closer to the exact ones as its group grows, the
+  whole scene as a group is the scene lookup, and relight.lookup.group_lookups gives each view
+  its group's lookup."""
+  from eval.errors import InputError
+  from nerfcast import data as nerf_data
+  views = _sphere_views(12, seed=3)
+  images = [np.where(h[..., None], _env(k, d - 2 * np.sum(d * n, -1, keepdims=True) * n), 0.0)
+            for k, (_, _, _, h, n, d) in enumerate(views)]
+  _write_scene(tmp_path / "s", views, images)
+  exact = np.stack([n for (_, _, _, _, n, _) in views])
+  errors = []
+  for group in ([0, 5], [0, 5, 1, 2], list(range(12))):
+    normals, _, hit = lookup.view_geometry(tmp_path / "s", SIZE, views=group)
+    k = group.index(5)
+    where = _interior(views[5][2] > 0.999) & hit[k]
+    errors.append(np.median(_angle_deg(normals[k][where], exact[5][where])))
+  assert errors[0] > errors[1] > errors[2], np.round(errors, 2)  # two masks carve a coarse hull
+  whole = lookup.view_geometry(tmp_path / "s", SIZE)
+  for a, b in zip(whole, lookup.view_geometry(tmp_path / "s", SIZE, views=list(range(12)))):
+    np.testing.assert_array_equal(a, b)
+  for bad in ([1, 2], [0, 0, 1], [0, 12]):  # no reference, a view twice, out of range
+    with pytest.raises(InputError, match="train_views"):
+      nerf_data.SceneData(tmp_path / "s", load_test=False, train_views=bad)
+
+  inputs = np.stack(images).astype(np.float32) * 2 - 1
+  masks = np.stack([c for (_, _, c, _, _, _) in views]).astype(np.float32)
+  scene = lookup.scene_lookup(tmp_path / "s", inputs, masks, 0)
+  np.testing.assert_allclose(lookup.group_lookups(tmp_path / "s", inputs, masks, 0, 12), scene, atol=1e-6)
+  pairs = lookup.group_lookups(tmp_path / "s", inputs, masks, 0, 2, cache_dir=tmp_path / "c")
+  assert len(list((tmp_path / "c").glob("*.npy"))) == 11  # one per group
+  np.testing.assert_allclose(pairs[0], scene[0], atol=1e-6)  # the reference as it is
+  for v in (3, 7):
+    np.testing.assert_allclose(pairs[v], lookup.scene_lookup(tmp_path / "s", inputs[[0, v]], masks[[0, v]], 0,
+                                                             views=[0, v])[1], atol=1e-6)
+    assert np.abs(pairs[v] - scene[v]).max() > 0.05  # two masks: another hull, another lookup
+  with pytest.raises(ValueError, match="views"):
+    lookup.scene_lookup(tmp_path / "s", inputs[[1, 2]], masks[[1, 2]], 0, views=[1, 2])
+
+
 def test_a_model_trained_on_the_lookup_records_it_and_the_cli_conditions_on_it(tiny_dataset, tmp_path, capsys):
   """A tiny run with train.reference_lookup_inputs: each scene is looked up once (its cache
   file), held-out scoring logs the lookup's PSNR beside the baselines, the export records it,
@@ -183,7 +228,8 @@ def test_a_model_trained_on_the_lookup_records_it_and_the_cli_conditions_on_it(t
   result = train.train(out, dataset=tiny_dataset, num_devices=1, reference_lookup_inputs=True,
                        heldout=tiny_dataset, heldout_every=1, heldout_frames=3, heldout_scenes=2, **run)
   assert result["step"] == 3
-  assert len(list((out / "lookup_cache").glob("*.npy"))) == len(data_lib.dataset_scene_paths(tiny_dataset))
+  # One file per training scene, one per held-out group (its own hull: 2 scenes, one group each).
+  assert len(list((out / "lookup_cache").glob("*.npy"))) == len(data_lib.dataset_scene_paths(tiny_dataset)) + 2
   with (out / "heldout.csv").open() as f:
     rows = list(csv.DictReader(f))
   assert rows and all(np.isfinite(float(r["reference_lookup_psnr"])) for r in rows)
