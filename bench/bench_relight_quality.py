@@ -58,7 +58,7 @@ def render_heldout(out: Path) -> Path:
   return out
 
 
-def load_heldout(dataset: Path, image_size: int) -> list[dict]:
+def load_heldout(dataset: Path, image_size: int, lookup_context: bool = False) -> list[dict]:
   """Per scene: inputs, targets [V, S, S, 3] in [-1, 1], masks [V, S, S], cameras, reference, class,
   and the reference lookup [V, S, S, 3] (relight.lookup: a baseline, and what a model trained on it
   is conditioned on)."""
@@ -66,7 +66,7 @@ def load_heldout(dataset: Path, image_size: int) -> list[dict]:
   from relight import data as data_lib
   scenes = []
   for path in data_lib.dataset_scene_paths(dataset):
-    arrays = data_lib.load_scene_arrays(path, image_size, reference_lookup=True)
+    arrays = data_lib.load_scene_arrays(path, image_size, reference_lookup=True, lookup_context=lookup_context)
     scene = load_scene(path, check_files=False)
     scenes.append({"name": path.name, "root": path, "class": scene.material_class, "inputs": arrays.inputs,
                    "targets": arrays.targets, "c2w": arrays.camera_to_world, "K": arrays.intrinsics,
@@ -118,11 +118,12 @@ def composed_ceiling(model, scenes: list[dict], conditioning_inputs: list[np.nda
   return out
 
 
-def group_lookups(scenes, group_size: int) -> list[np.ndarray]:
+def group_lookups(scenes, group_size: int, context: bool = False) -> list[np.ndarray]:
   """Per scene [V, S, S, 3]: each view looked up with its group only, on the hull of the group's
   masks (relight.lookup.group_lookups): what the model relighting that group is given."""
   from relight import lookup as lookup_lib
-  return [lookup_lib.group_lookups(s["root"], s["inputs"], s["masks"], s["ref"], group_size) for s in scenes]
+  return [lookup_lib.group_lookups(s["root"], s["inputs"], s["masks"], s["ref"], group_size, context=context)
+          for s in scenes]
 
 
 def relight_all(model, scenes, group_size, steps, guidance, sampler,
@@ -178,7 +179,8 @@ def main(argv=None) -> int:
     a.group_sizes, steps_list, guidance_list = sorted({1, max(a.group_sizes)}), steps_list[:1], guidance_list[:1]
   heldout = a.heldout or render_heldout(a.out / "heldout")
   t0 = time.perf_counter()
-  scenes = load_heldout(heldout, model.image_size)
+  context = bool(model.record.get("lookup_context_inputs"))  # the lookup's parts are conditioning too
+  scenes = load_heldout(heldout, model.image_size, context)
   lookup_seconds = time.perf_counter() - t0  # loading, the hulls and the lookups
   rows = []
 
@@ -192,13 +194,13 @@ def main(argv=None) -> int:
   t0 = time.perf_counter()
   transfer = [baselines.color_transfer(to_unit(s["inputs"]), s["masks"], s["ref"]) * 2 - 1 for s in scenes]
   add("colour transfer", "-", "-", "-", transfer, time.perf_counter() - t0)
-  add("reference lookup (no model)", "-", "-", "-", [s["lookup"] for s in scenes], lookup_seconds)
+  add("reference lookup (no model)", "-", "-", "-", [s["lookup"][..., :3] for s in scenes], lookup_seconds)
   t0 = time.perf_counter()
   add("VAE ceiling (relit_gt round trip)", "-", "-", "-", vae_round_trip(model, scenes), time.perf_counter() - t0)
   if model.record.get("pixel_residual"):
     t0 = time.perf_counter()
     add("ceiling: relit_gt composed in px", "-", "-", "-", composed_ceiling(
-        model, scenes, [s["lookup"] for s in scenes] if model.record.get("reference_lookup_inputs")
+        model, scenes, [s["lookup"][..., :3] for s in scenes] if model.record.get("reference_lookup_inputs")
         else transfer if model.record.get("color_transfer_inputs") else [s["inputs"] for s in scenes]),
         time.perf_counter() - t0)
   # Oracles read relit_gt: how much of colour transfer's error is global colour, how much shading.
@@ -215,8 +217,8 @@ def main(argv=None) -> int:
   for n in a.group_sizes:
     if uses_lookup and not a.scene_hull:
       t0 = time.perf_counter()
-      lookups[n] = group_lookups(scenes, n + 1)
-      add("reference lookup, group hulls", n, "-", "-", lookups[n], time.perf_counter() - t0)
+      lookups[n] = group_lookups(scenes, n + 1, context)
+      add("reference lookup, group hulls", n, "-", "-", [x[..., :3] for x in lookups[n]], time.perf_counter() - t0)
     preds, seconds = relight_all(model, scenes, n + 1, steps_list[0], guidance_list[0], a.sampler,
                                  lookups=lookups.get(n))
     add("model", n, steps_list[0], guidance_list[0], preds, seconds)

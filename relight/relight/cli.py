@@ -196,7 +196,8 @@ def skip_reason(scene, split) -> str | None:
 
 
 def _relight_group(model: LoadedModel, inputs, c2w, intrinsics, *, steps, guidance, sampler, rng):
-  """inputs [N, S, S, 3] in [-1, 1] (view 0 the reference) -> relit [N, S, S, 3] in [-1, 1]."""
+  """inputs [N, S, S, 3 K] in [-1, 1] (view 0 the reference; K images a view,
+  conditioning.build) -> relit [N, S, S, 3] in [-1, 1]."""
   relit = conditioning.relit_images(model.unet, model.vae, model.latent_scale, inputs[None], c2w[None],
                                     intrinsics[None], steps=steps, guidance=guidance, sampler=sampler,
                                     rng=rng, schedule=schedule_lib.NoiseSchedule(),
@@ -215,7 +216,7 @@ def relight_views(model: LoadedModel, inputs, camera_to_world, intrinsics, refer
   colour-transferred inputs (its record's "color_transfer_inputs") gets them so here too.
   lookup [V, S, S, 3] in [-1, 1]: the views' reference lookup (relight.lookup.scene_lookup), what
   a model trained on it (its record's "reference_lookup_inputs") is conditioned on; such a model
-  needs it.
+  needs it ([V, S, S, 12], its context parts too, for one with "lookup_context_inputs").
   change_blur_px: sigma of the low-pass of each view's change over its conditioning image inside
   the mask (conditioning.low_passed_change); None takes the checkpoint's (change_blur_default).
   Returns {view: relit [S, S, 3] in [-1, 1]} for every view but the reference.
@@ -227,6 +228,10 @@ def relight_views(model: LoadedModel, inputs, camera_to_world, intrinsics, refer
     if lookup is None:
       raise ValueError("this model is conditioned on the reference lookup: pass lookup (relight.lookup.scene_lookup)")
     inputs = np.asarray(lookup, np.float32)
+    channels = 3 * (4 if model.record.get("lookup_context_inputs") else 1)
+    if inputs.shape[-1] != channels:
+      raise ValueError(f"this model reads {channels} lookup channels, lookup has {inputs.shape[-1]} "
+                       "(relight.lookup.scene_lookup's context)")
   elif model.record.get("color_transfer_inputs"):
     inputs = data_lib.color_transferred(inputs, masks, reference)
   relit = {}
@@ -238,7 +243,7 @@ def relight_views(model: LoadedModel, inputs, camera_to_world, intrinsics, refer
     out = _relight_group(model, inputs[padded], camera_to_world[padded], intrinsics[padded],
                          steps=steps, guidance=guidance, sampler=sampler, rng=jax.random.fold_in(rng, g))
     for k, v in enumerate(group[1:], start=1):
-      relit[v] = np.clip(np.asarray(conditioning.low_passed_change(out[k], inputs[v], masks[v], sigma)),
+      relit[v] = np.clip(np.asarray(conditioning.low_passed_change(out[k], inputs[v][..., :3], masks[v], sigma)),
                          -1.0, 1.0) if sigma > 0 else out[k]
   return relit
 
@@ -283,7 +288,7 @@ def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=
   if model.record.get("reference_lookup_inputs"):
     from relight import lookup as lookup_lib
     lookup = lookup_lib.scene_lookup(scene.root, inputs, np.ones(inputs.shape[:3], np.float32) if masks is None
-                                     else masks, ref)
+                                     else masks, ref, context=bool(model.record.get("lookup_context_inputs")))
   relit = relight_views(model, inputs, srgb.camera_to_world, intrinsics, ref, group_size, steps=steps,
                         guidance=guidance, sampler=sampler, seed=seed, progress=progress, masks=masks,
                         change_blur_px=change_blur_px, lookup=lookup)

@@ -26,14 +26,19 @@ def build(vae, inputs, camera_to_world, intrinsics, latent_scale):
 
   Args:
     vae: KLAutoencoder.
-    inputs: [B, N, H, W, 3] input images in [-1, 1].
+    inputs: [B, N, H, W, 3 K] input images in [-1, 1]: K images per view (the first is the one
+      relighting starts from; the others context, UNetConfig.context_sets = K - 1), each
+      encoded alone and their latents concatenated.
     camera_to_world: [B, N, 4, 4]; intrinsics: [B, N, 3, 3] in pixels of H x W.
     latent_scale: scalar (1 / std of the VAE latents).
   Returns:
-    {"cond_latents" [B, N, h, w, C], "raymaps" [B, N, h, w, 6],
+    {"cond_latents" [B, N, h, w, C K], "raymaps" [B, N, h, w, 6],
      "reference_map" [B, N, h, w, 1]}, all in the latents' dtype.
   """
-  cond = encode_latents(vae, inputs, latent_scale)
+  if inputs.shape[-1] % 3:
+    raise ValueError(f"conditioning.build: inputs of {inputs.shape[-1]} channels are not RGB images")
+  cond = jnp.concatenate([encode_latents(vae, inputs[..., k:k + 3], latent_scale)
+                          for k in range(0, inputs.shape[-1], 3)], axis=-1)
   n, latent_hw, image_hw = cond.shape[1], cond.shape[2:4], inputs.shape[2:4]
   rays = jax.vmap(lambda c2w, k: raymap_lib.raymaps(c2w, k, latent_hw, image_hw, 0))(
       camera_to_world, intrinsics)
@@ -44,7 +49,8 @@ def build(vae, inputs, camera_to_world, intrinsics, latent_scale):
 
 def relit_images(unet, vae, latent_scale, inputs, camera_to_world, intrinsics, *, steps, guidance,
                  sampler, rng, schedule, residual=False, pixel_residual=False):
-  """Relights B groups: inputs [B, N, H, W, 3] in [-1, 1] (view 0 the reference) ->
+  """Relights B groups: inputs [B, N, H, W, 3 K] in [-1, 1] (view 0 the reference; K images a
+  view, see `build`) ->
   [B, N, H, W, 3] in [-1, 1], every view lit like view 0 (the reference's own output
   is the model's too; callers keep the reference's pixels).
 
@@ -58,7 +64,7 @@ def relit_images(unet, vae, latent_scale, inputs, camera_to_world, intrinsics, *
   z = sampling.sample(unet, cond["cond_latents"], cond["raymaps"], cond["reference_map"],
                       sampler=sampler, steps=steps, guidance_scale=guidance, rng=rng,
                       schedule=schedule)
-  return _compose_jit(vae, z, cond["cond_latents"], jnp.asarray(inputs, jnp.float32),
+  return _compose_jit(vae, z, cond["cond_latents"][..., :z.shape[-1]], jnp.asarray(inputs, jnp.float32)[..., :3],
                       jnp.float32(latent_scale), residual=bool(residual), pixel_residual=bool(pixel_residual))
 
 

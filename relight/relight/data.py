@@ -96,13 +96,15 @@ class SceneArrays:
   intrinsics: np.ndarray      # [V, 3, 3]
   reference_index: int
   masks: np.ndarray = None    # [V, S, S] foreground coverage in [0, 1] (ones without masks)
-  lookup: np.ndarray = None   # [V, S, S, 3] the reference lookup's conditioning images (relight.lookup)
+  lookup: np.ndarray = None   # [V, S, S, 3] the reference lookup's conditioning images (relight.lookup;
+                              # [V, S, S, 12] with its context parts, lookup.CONTEXT_PARTS)
 
 
 def load_scene_arrays(path, image_size: int, target_set: str = "relit_gt", *, reference_lookup: bool = False,
-                      lookup_cache=None) -> SceneArrays:
+                      lookup_cache=None, lookup_context: bool = False) -> SceneArrays:
   """A scene's training views at `image_size`; with `reference_lookup`, also their reference
-  lookup (relight.lookup.scene_lookup, kept in `lookup_cache` when given)."""
+  lookup (relight.lookup.scene_lookup, kept in `lookup_cache` when given; with its context
+  parts where `lookup_context`)."""
   scene = load_scene(path, check_files=False)
   inputs = load_split(scene, "train", color_space="srgb")
   targets = load_split(scene, "train", image_set=target_set, color_space="srgb")
@@ -127,7 +129,7 @@ def load_scene_arrays(path, image_size: int, target_set: str = "relit_gt", *, re
   if reference_lookup:
     from relight import lookup as lookup_lib
     arrays.lookup = lookup_lib.scene_lookup(scene.root, arrays.inputs, arrays.masks, arrays.reference_index,
-                                            cache_dir=lookup_cache)
+                                            cache_dir=lookup_cache, context=lookup_context)
   return arrays
 
 
@@ -164,7 +166,7 @@ class SceneBatchIterator:
   def __init__(self, scene_paths, *, global_batch: int, frames: int, image_size: int,
                seed: int = 0, target_set: str = "relit_gt", process_index: int = 0,
                process_count: int = 1, cache_size: int = 256, color_transfer: bool = False,
-               reference_lookup: bool = False, lookup_cache=None):
+               reference_lookup: bool = False, lookup_cache=None, lookup_context: bool = False):
     self.scene_paths = [Path(p) for p in scene_paths]
     if not self.scene_paths:
       raise ValueError("a training dataset needs at least one scene")
@@ -187,6 +189,7 @@ class SceneBatchIterator:
     # so made once per scene (and kept on disk in `lookup_cache` across epochs and restarts).
     self.reference_lookup = bool(reference_lookup)
     self.lookup_cache = lookup_cache
+    self.lookup_context = bool(lookup_context)  # inputs [N, S, S, 12]: lookup.CONTEXT_PARTS
 
   # -- state
   def state(self) -> dict:
@@ -208,7 +211,7 @@ class SceneBatchIterator:
         self._cache.pop(next(iter(self._cache)))
       self._cache[index] = load_scene_arrays(self.scene_paths[index], self.image_size, self.target_set,
                                              reference_lookup=self.reference_lookup,
-                                             lookup_cache=self.lookup_cache)
+                                             lookup_cache=self.lookup_cache, lookup_context=self.lookup_context)
     return self._cache[index]
 
   def sample(self, epoch: int, position: int) -> dict:

@@ -49,8 +49,12 @@ def unflat(template, flat_params: dict, where):
 
 
 def _config(cls, d: dict):
-  fields = {f.name for f in dataclasses.fields(cls)}
-  return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in fields})
+  # Every field is passed: a field the record lacks takes the class's own default, not what an
+  # active gin config binds (a run's gin must not rewrite the model an older record describes).
+  fields = dataclasses.fields(cls)
+  values = {f.name: f.default for f in fields if f.default is not dataclasses.MISSING}
+  values.update({k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in {f.name for f in fields}})
+  return cls(**values)
 
 
 def model_configs(record: dict, where) -> tuple:

@@ -29,11 +29,12 @@ class HeldoutGroups:
   intrinsics: np.ndarray       # [B, N, 3, 3]
   names: list                  # scene names
   material_classes: list
-  lookup: np.ndarray = None    # [B, N, S, S, 3] the reference lookup's conditioning images (relight.lookup)
+  lookup: np.ndarray = None    # [B, N, S, S, 3] the reference lookup's conditioning images (relight.lookup;
+                               # 12 channels with its context parts)
 
 
 def load_groups(dataset, *, frames: int, image_size: int, max_scenes: int | None = None,
-                reference_lookup: bool = False, lookup_cache=None) -> HeldoutGroups:
+                reference_lookup: bool = False, lookup_cache=None, lookup_context: bool = False) -> HeldoutGroups:
   """The first group (reference + next frames - 1 views) of each held-out scene; with
   `reference_lookup`, also their reference lookup on the hull of the group's own masks
   (relight.lookup.scene_lookup's views: the group is all the model is given)."""
@@ -54,7 +55,8 @@ def load_groups(dataset, *, frames: int, image_size: int, max_scenes: int | None
     if reference_lookup:
       from relight import lookup as lookup_lib
       rows["lookup"].append(lookup_lib.scene_lookup(path, arrays.inputs[views], arrays.masks[views],
-                                                    arrays.reference_index, cache_dir=lookup_cache, views=views))
+                                                    arrays.reference_index, cache_dir=lookup_cache, views=views,
+                                                    context=lookup_context))
     names.append(scene.root.name)
     classes.append(scene.material_class)
   return HeldoutGroups(**{k: np.stack(v) for k, v in rows.items()}, names=names, material_classes=classes)
@@ -80,5 +82,5 @@ def baseline_images(groups: HeldoutGroups) -> dict:
                        zip(groups.inputs, groups.masks)]) * 2.0 - 1.0
   out = {"identity": groups.inputs, "color transfer": transfer}
   if groups.lookup is not None:
-    out["reference lookup"] = groups.lookup
+    out["reference lookup"] = groups.lookup[..., :3]
   return out

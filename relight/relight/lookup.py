@@ -93,16 +93,23 @@ def _kernel_mean(queries, keys, values, kappa):
   return np.concatenate(means), np.concatenate(weights)
 
 
+# With `context`, a view's lookup is these four images (channels-last, 3 each): the lookup, then
+# what the model may weigh differently by material (UNetConfig.context_sets = 3): the normal
+# lookup and the reflected-direction lookup (each under the same trust and detail; their mean is
+# the lookup), and the colour-transferred view itself.
+CONTEXT_PARTS = ("lookup", "normal lookup", "reflected lookup", "colour transfer")
+
+
 def reference_lookup(colors, masks, normals, directions, hit, reference: int, kappa: float = KAPPA,
                      prior_weight: float = PRIOR_WEIGHT, detail_sigma: float = DETAIL_SIGMA_PX,
-                     detail_gain: float = DETAIL_GAIN):
+                     detail_gain: float = DETAIL_GAIN, context: bool = False):
   """Every view's foreground read from the reference's (see module doc).
 
   colors [V, S, S, 3] in [0, 1] (the colour-transferred views: what a pixel keeps where the
   reference has nothing to give), masks [V, S, S] coverage, normals, directions [V, S, S, 3]
   unit, hit [V, S, S] bool (view_geometry). -> [V, S, S, 3] in [0, 1]; view `reference` and
   the background unchanged. detail_sigma, detail_gain: the view's own detail added back (see
-  DETAIL_SIGMA_PX); gain 0 leaves it out.
+  DETAIL_SIGMA_PX); gain 0 leaves it out. context: [V, S, S, 12], the CONTEXT_PARTS.
   """
   colors = np.asarray(colors, np.float64)
   masks = np.clip(np.asarray(masks, np.float64), 0.0, 1.0)
@@ -110,8 +117,11 @@ def reference_lookup(colors, masks, normals, directions, hit, reference: int, ka
   refl = reflected(directions, normals)
   keys = np.flatnonzero(((masks[reference] > 0.5) & hit[reference]).ravel())
   out = colors.copy()
+  parts = [colors.copy(), colors.copy()]  # by the normal, by the reflected direction
+  finish = lambda: (np.concatenate([np.clip(x, 0.0, 1.0) for x in [out] + parts + [colors]], -1) if context
+                    else np.clip(out, 0.0, 1.0))
   if len(keys) == 0:
-    return out
+    return finish()
   keys = keys[np.linspace(0, len(keys) - 1, min(len(keys), MAX_KEYS)).round().astype(int)]
   ref_n, ref_r = normals[reference].reshape(-1, 3)[keys], refl[reference].reshape(-1, 3)[keys]
   ref_c = colors[reference].reshape(-1, 3)[keys]
@@ -134,7 +144,9 @@ def reference_lookup(colors, masks, normals, directions, hit, reference: int, ka
     trust = masks[v][where][:, None] * w_r / (w_r + prior_weight)
     looked_up = 0.5 * (by_n + by_r) + detail[v][where]
     out[v][where] = trust * looked_up + (1.0 - trust) * colors[v][where]
-  return np.clip(out, 0.0, 1.0)
+    for part, by in zip(parts, (by_n, by_r)):
+      part[v][where] = trust * (by + detail[v][where]) + (1.0 - trust) * colors[v][where]
+  return finish()
 
 
 CACHE_VERSION = 2
@@ -150,22 +162,24 @@ def claim_cache(cache_dir) -> Path:
                           overwrite_does="write lookup files into it")
 
 
-def _cache_file(cache_dir, scene_root: Path, image_size: int, views=None) -> Path:
+def _cache_file(cache_dir, scene_root: Path, image_size: int, views=None, context=False) -> Path:
   """One file per (scene, size, views, lookup settings); the scene file's size and mtime are in
   the key, so a re-rendered scene is looked up again."""
   import hashlib
   stat = (scene_root / "scene.json").stat()
   key = json.dumps([str(scene_root.resolve()), image_size, KAPPA, PRIOR_WEIGHT, MAX_KEYS, DETAIL_SIGMA_PX,
                     DETAIL_GAIN, CACHE_VERSION,
-                    stat.st_size, stat.st_mtime_ns] + ([] if views is None else [[int(v) for v in views]]))
+                    stat.st_size, stat.st_mtime_ns] + ([] if views is None else [[int(v) for v in views]])
+                   + (["context"] if context else []))
   return Path(cache_dir) / f"{scene_root.name}-{hashlib.sha1(key.encode()).hexdigest()[:16]}.npy"
 
 
-def scene_lookup(scene_root, inputs, masks, reference: int, *, cache_dir=None, views=None):
+def scene_lookup(scene_root, inputs, masks, reference: int, *, cache_dir=None, views=None, context=False):
   """The conditioning images of a scene's training views: each view colour-transferred to the
   reference (relight.data.color_transferred), then read from the reference through the hull
   (reference_lookup). inputs [V, S, S, 3] in [-1, 1] at the model's size S, masks [V, S, S].
-  -> [V, S, S, 3] float32 in [-1, 1]. A scene without masks (no hull) gets colour transfer only.
+  -> [V, S, S, 3] float32 in [-1, 1] ([V, S, S, 12] with `context`: CONTEXT_PARTS). A scene
+  without masks (no hull) gets colour transfer only.
 
   views: the training-view indices (`reference` among them) that are looked up together, on the
   hull of their masks alone: inputs and masks are then those views', in that order, and
@@ -181,17 +195,20 @@ def scene_lookup(scene_root, inputs, masks, reference: int, *, cache_dir=None, v
     if len(views) != len(inputs) or reference not in views:
       raise ValueError(f"views {views}: one index per input view ({len(inputs)}), the reference {reference} among them")
   local_reference = reference if views is None else views.index(reference)
-  path = _cache_file(cache_dir, scene_root, size, views) if cache_dir is not None else None
+  path = _cache_file(cache_dir, scene_root, size, views, context) if cache_dir is not None else None
   if path is not None and path.exists():
     try:
       cached = np.load(path)
-      if cached.shape == np.shape(inputs):
+      if cached.shape == np.shape(inputs)[:3] + (3 * (len(CONTEXT_PARTS) if context else 1),):
         return cached
     except (OSError, ValueError):
       pass  # a damaged cache file is computed again and replaced
   colors = (data_lib.color_transferred(np.asarray(inputs), masks, local_reference).astype(np.float64) + 1.0) / 2.0
   geometry = view_geometry(scene_root, size, views)
-  looked_up = colors if geometry is None else reference_lookup(colors, masks, *geometry, local_reference)
+  if geometry is None:
+    looked_up = np.concatenate([colors] * len(CONTEXT_PARTS), -1) if context else colors
+  else:
+    looked_up = reference_lookup(colors, masks, *geometry, local_reference, context=context)
   out = (looked_up * 2.0 - 1.0).astype(np.float32)
   if path is not None:
     claim_cache(path.parent)
@@ -202,16 +219,18 @@ def scene_lookup(scene_root, inputs, masks, reference: int, *, cache_dir=None, v
   return out
 
 
-def group_lookups(scene_root, inputs, masks, reference: int, group_size: int, *, cache_dir=None):
+def group_lookups(scene_root, inputs, masks, reference: int, group_size: int, *, cache_dir=None,
+                  context=False):
   """Every view looked up with its relighting group only (relight.cli.relight_groups: the
   reference and up to group_size - 1 others), on the hull of that group's masks: what a model
   given just those views has. inputs [V, S, S, 3] in [-1, 1], masks [V, S, S] -> [V, S, S, 3]
-  float32 in [-1, 1] (the reference as scene_lookup gives it)."""
+  float32 in [-1, 1] (the reference as scene_lookup gives it; [V, S, S, 12] with `context`)."""
   from relight.cli import relight_groups
   inputs, masks = np.asarray(inputs), np.asarray(masks)
-  out = np.empty(inputs.shape, np.float32)
+  out = np.empty(inputs.shape[:3] + (3 * (len(CONTEXT_PARTS) if context else 1),), np.float32)
   for group in relight_groups(len(inputs), reference, group_size):
-    out[group] = scene_lookup(scene_root, inputs[group], masks[group], reference, cache_dir=cache_dir, views=group)
+    out[group] = scene_lookup(scene_root, inputs[group], masks[group], reference, cache_dir=cache_dir, views=group,
+                              context=context)
   return out
 
 
@@ -227,6 +246,8 @@ def main(argv=None) -> int:
   p.add_argument("--cache", type=Path, required=True)
   p.add_argument("--shard", type=int_at_least(0), default=0)
   p.add_argument("--num-shards", type=int_at_least(1), default=1)
+  p.add_argument("--context", action="store_true",
+                 help="the lookup's context parts too (CONTEXT_PARTS; a run with train.lookup_context_inputs)")
   a = p.parse_args(argv)
 
   def run():
@@ -235,7 +256,8 @@ def main(argv=None) -> int:
     paths = [s for d in a.dataset for s in data_lib.dataset_scene_paths(d)][a.shard::a.num_shards]
     claim_cache(a.cache)  # before any work: a folder of someone else's files is refused
     for path in tqdm(paths, desc=f"reference lookup shard {a.shard}/{a.num_shards}"):
-      data_lib.load_scene_arrays(path, a.image_size, reference_lookup=True, lookup_cache=a.cache)
+      data_lib.load_scene_arrays(path, a.image_size, reference_lookup=True, lookup_cache=a.cache,
+                                 lookup_context=a.context)
     return 0
   return run_cli(run)
 

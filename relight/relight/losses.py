@@ -22,7 +22,8 @@ def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, reference_weight=0.
     unet: MultiviewUNet.
     batch: dict with
       target_latents [B, N, h, w, C]: scaled clean latents of the relit targets,
-      cond_latents [B, N, h, w, C]: scaled latents of the input images,
+      cond_latents [B, N, h, w, C * K]: scaled latents of the input images (K sets: the
+        first is what residual latents are relative to, the rest context, UNetConfig.context_sets),
       raymaps [B, N, h, w, 6], reference_map [B, N, h, w, 1].
     rng: PRNG key (noise, times, reference dropping).
     schedule: schedule.NoiseSchedule (its log-SNR shift uses N from the batch).
@@ -48,8 +49,9 @@ def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, reference_weight=0.
   if missing:
     raise ValueError(f"diffusion_loss: batch lacks {missing}")
   x0 = batch["target_latents"].astype(jnp.float32)
+  base = batch["cond_latents"][..., :x0.shape[-1]].astype(jnp.float32)  # context sets follow it
   if residual:
-    x0 = x0 - batch["cond_latents"].astype(jnp.float32)
+    x0 = x0 - base
   b, n = x0.shape[:2]
   k_t, k_eps, k_drop = jax.random.split(rng, 3)
   t = 1.0 - jax.random.uniform(k_t, (b,))  # (0, 1]: never the noise-free end
@@ -74,8 +76,7 @@ def diffusion_loss(unet, batch, rng, schedule, *, drop_prob, reference_weight=0.
   if pixel_loss is not None:
     x0_pred, _ = schedule.to_x0_eps(pred.astype(jnp.float32), x_t, alpha, sigma)
     vae = pixel_loss["vae"]
-    images = conditioning.compose(vae, x0_pred, batch["cond_latents"].astype(jnp.float32),
-                                  pixel_loss["inputs"], pixel_loss["latent_scale"], residual=residual,
+    images = conditioning.compose(vae, x0_pred, base, pixel_loss["inputs"][..., :3], pixel_loss["latent_scale"], residual=residual,
                                   pixel_residual=pixel_loss.get("pixel_residual", False))
     targets = pixel_loss["targets"].astype(jnp.float32)
     pixel_view = jnp.mean(jnp.square(images - targets), axis=(2, 3, 4))  # [B, N]

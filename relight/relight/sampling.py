@@ -176,7 +176,7 @@ def sample(unet, cond_latents, raymaps, reference_map, *, sampler="ddim", steps=
 
   Args:
     unet: MultiviewUNet.
-    cond_latents [B, N, h, w, C], raymaps [B, N, h, w, 6], reference_map [B, N, h, w, 1].
+    cond_latents [B, N, h, w, C * (1 + context_sets)], raymaps [B, N, h, w, 6], reference_map [B, N, h, w, 1].
     sampler: "ddim" | "dpmpp2m"; steps: solver steps (NFE = steps + 1).
     guidance_scale: CFG weight w (1 = no guidance; the paper's default 3).
     rng: key of the initial noise.
@@ -187,7 +187,8 @@ def sample(unet, cond_latents, raymaps, reference_map, *, sampler="ddim", steps=
   """
   solver_plan = plan(schedule, cond_latents.shape[1], sampler, steps, t_min=t_min,
                      spacing=spacing)
-  x_init = jax.random.normal(rng, cond_latents.shape, jnp.float32)
+  # The sample has one set of latents (cond_latents may carry context sets after it).
+  x_init = jax.random.normal(rng, cond_latents.shape[:-1] + (unet.config.latent_channels,), jnp.float32)
   return _sample_jit(unet, cond_latents, raymaps, reference_map, x_init,
                      jnp.float32(guidance_scale), plan_arrays(solver_plan),
                      prediction=schedule.prediction, use_cfg=guidance_scale != 1.0,

@@ -355,12 +355,13 @@ class HeldoutScorer:
 
   def __init__(self, out: Path, dataset, *, every: int, frames: int, max_scenes: int, image_size: int,
                sampler_steps: int, resume_step: int, color_transfer: bool = False, residual: bool = False,
-               pixel_residual: bool = False, reference_lookup: bool = False, lookup_cache=None):
+               pixel_residual: bool = False, reference_lookup: bool = False, lookup_cache=None,
+               lookup_context: bool = False):
     self.every, self.sampler_steps, self.residual = int(every), int(sampler_steps), bool(residual)
     self.pixel_residual = bool(pixel_residual)
     self.groups = heldout_lib.load_groups(dataset, frames=frames, image_size=image_size,
                                           max_scenes=max_scenes, reference_lookup=reference_lookup,
-                                          lookup_cache=lookup_cache)
+                                          lookup_cache=lookup_cache, lookup_context=lookup_context)
     g = self.groups  # what the model is conditioned on (the baselines below use the raw inputs)
     if reference_lookup:
       self.cond_inputs = g.lookup
@@ -485,7 +486,7 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
           init_from_models=("unet", "vae"), vae_ema_decay: float | None = None, heldout=None,
           heldout_every: int = 0, heldout_frames: int = 4, heldout_scenes: int = 8,
           heldout_sampler_steps: int = 1, reference_lookup_inputs: bool = False, lookup_cache=None,
-          overwrite: bool = False) -> dict:
+          lookup_context_inputs: bool = False, overwrite: bool = False) -> dict:
   """Trains (or resumes) a run in `out`; returns {"step", "stage", "loss", ...}.
 
   dataset: a dataset folder (manifest.json), a scene folder, or a list of them.
@@ -508,6 +509,11 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
     normal or reflected direction on the visual hull of the scene's masks); recorded, and the
     CLI does the same. Each scene is looked up once, kept in `lookup_cache` (default
     OUT/lookup_cache; `python -m relight.lookup` fills it ahead in parallel).
+  lookup_context_inputs: with reference_lookup_inputs, the denoiser also reads the lookup's
+    normal and reflected parts and the colour-transferred view (relight.lookup.CONTEXT_PARTS),
+    as three more sets of conditioning latents (UNetConfig.context_sets = 3), so that it can
+    weigh them by material; recorded. An init_from model of context_sets 0 is widened
+    (unet.widen_conv_in: the new input weights start at zero, so the model starts as it was).
   residual_latents: the denoiser diffuses relit - input latents (losses.diffusion_loss's
     residual), recorded so that sampling adds the input back (relight.conditioning).
   max_noise_fraction: fraction of scenes trained at t = 1, where the shipped 1-step sampler
@@ -550,7 +556,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
                residual_latents=residual_latents, max_noise_fraction=max_noise_fraction,
                pixel_loss_weight=pixel_loss_weight, pixel_residual=pixel_residual, init_from=init_from,
                init_from_models=init_from_models, vae_ema_decay=vae_ema_decay, overwrite=overwrite,
-               reference_lookup_inputs=reference_lookup_inputs, lookup_cache=lookup_cache)
+               reference_lookup_inputs=reference_lookup_inputs, lookup_cache=lookup_cache,
+               lookup_context_inputs=lookup_context_inputs)
   state, record, start = _resume(run)
   out, mesh = run.out, run.mesh
   stop = StopFlag()
@@ -567,7 +574,8 @@ def train(out, *, dataset=gin.REQUIRED, stages=gin.REQUIRED, vae_stage=None, bat
                                sampler_steps=heldout_sampler_steps, resume_step=start,
                                color_transfer=color_transfer_inputs, residual=residual_latents,
                                pixel_residual=pixel_residual,
-                               reference_lookup=reference_lookup_inputs, lookup_cache=run.iterator.lookup_cache)
+                               reference_lookup=reference_lookup_inputs, lookup_cache=run.iterator.lookup_cache,
+                               lookup_context=lookup_context_inputs)
     state, record, step, loss, stopped = _stage_loop(run, state, record, start, stop, log, scorer)
   finally:
     stop.uninstall()
@@ -592,7 +600,7 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
            latent_scale_batches, progress, stop_at_step, decoder_stage, color_transfer_inputs,
            residual_latents, max_noise_fraction=0.0, pixel_loss_weight=0.0, pixel_residual=False,
            init_from=None, init_from_models=("unet", "vae"), vae_ema_decay=None, overwrite=False,
-           views=1, reference_lookup_inputs=False, lookup_cache=None) -> _Run:
+           views=1, reference_lookup_inputs=False, lookup_cache=None, lookup_context_inputs=False) -> _Run:
   """Checks the arguments and reads the dataset (before anything is written), then makes
   the run folder, mesh, data iterator, models, initial state, step functions and
   checkpointer. Arguments: train's."""
@@ -623,6 +631,16 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
     raise InputError("train.vae_ema_decay", f"must be in [0, 1) or None, got {vae_ema_decay}")
   if pixel_residual and not residual_latents:
     raise InputError("train.pixel_residual", "needs train.residual_latents = True")
+  if lookup_context_inputs:
+    from relight import lookup as lookup_lib
+    if not reference_lookup_inputs:
+      raise InputError("train.lookup_context_inputs", "needs train.reference_lookup_inputs = True")
+    if unet_config.context_sets != len(lookup_lib.CONTEXT_PARTS) - 1:
+      raise InputError("UNetConfig.context_sets", f"train.lookup_context_inputs gives {len(lookup_lib.CONTEXT_PARTS) - 1} "
+                                                  f"context sets ({lookup_lib.CONTEXT_PARTS[1:]}), got {unet_config.context_sets}")
+  elif unet_config.context_sets:
+    raise InputError("UNetConfig.context_sets", f"{unet_config.context_sets} context sets need "
+                                                "train.lookup_context_inputs = True (nothing else gives them)")
   if init_from is not None and vae_stage.steps:
     raise InputError("train.init_from", "fine-tunes a trained run: give it no VAE stage (vae_stage steps 0)")
   init_from_models = tuple(init_from_models)
@@ -660,7 +678,7 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
       scene_paths, global_batch=batch_size, frames=plan.stages[0].frames, image_size=image_size,
       seed=seed, process_index=jax.process_index(), process_count=jax.process_count(),
       color_transfer=color_transfer_inputs, reference_lookup=reference_lookup_inputs,
-      lookup_cache=(Path(lookup_cache) if lookup_cache is not None else out / "lookup_cache")
+      lookup_context=lookup_context_inputs, lookup_cache=(Path(lookup_cache) if lookup_cache is not None else out / "lookup_cache")
       if reference_lookup_inputs else None)
 
   # Models and state: built concretely (tiny) then laid out on the mesh.
@@ -683,7 +701,8 @@ def _setup(out, *, dataset, stages, vae_stage, batch_size, image_size, seed, ema
   record_fields = {"unet_config": _config_dict(unet_config), "vae_config": _config_dict(vae_config),
                    "image_size": image_size, "color_transfer_inputs": bool(color_transfer_inputs),
                    "residual_latents": bool(residual_latents), "pixel_residual": bool(pixel_residual),
-                   "reference_lookup_inputs": bool(reference_lookup_inputs)}
+                   "reference_lookup_inputs": bool(reference_lookup_inputs),
+                   "lookup_context_inputs": bool(lookup_context_inputs)}
   if init_from is not None:
     record_fields["init_from"] = str(Path(init_from).absolute())
     record_fields["init_from_models"] = list(init_from_models)
@@ -722,6 +741,8 @@ def _check_init_from(source: Path, unet_config, vae_config, image_size: int,
                   image_size=record["image_size"])
     ours = {"unet_config": unet_config, "vae_config": vae_config, "image_size": image_size}
     if "unet" not in models:  # a new UNet on the export's VAE: its configs are this run's own
+      del ours["unet_config"]
+    elif unet_lib.widens(theirs["unet_config"], unet_config):  # more context sets: widen_conv_in
       del ours["unet_config"]
     for key, value in ours.items():
       if theirs[key] != value:
@@ -766,7 +787,15 @@ def _init_from_export(run: _Run, record: dict):
   state = {"step": jnp.zeros((), jnp.int32)}
   for name, tx in (("unet", run.fns.unet_tx), ("vae", run.fns.vae_tx)):
     if name in run.init_from_models:
-      state[name] = init_part(export_lib.unflat(run.state[name]["params"], flat[name], where), tx)
+      params = flat[name]
+      if name == "unet":  # an export of fewer context sets: its first convolution widened
+        theirs, _ = export_lib.model_configs(source_record, where)
+        ours, _ = export_lib.model_configs(run.record_fields, where)
+        if unet_lib.widens(theirs, ours):
+          params = unet_lib.widen_conv_in(params, theirs, ours)
+          _log(f"the export's UNet widened from {theirs.context_sets} to {ours.context_sets} "
+               "context sets (their input weights start at zero)")
+      state[name] = init_part(export_lib.unflat(run.state[name]["params"], params, where), tx)
     else:  # this run's own initial values (the seed's random init, a fresh optimizer state)
       state[name] = run.state[name]
   _log(f"fine-tuning the export {run.init_from}'s {' and '.join(run.init_from_models)} (latent scale "

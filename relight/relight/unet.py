@@ -68,6 +68,12 @@ class UNetConfig:
   # every convolution of every view, not only through the 3D attention. Zero where the
   # reference is dropped (guidance), so masking still removes all of the reference.
   reference_embedding: bool = False
+  # Further sets of conditioning latents per view (cond_latents then has latent_channels * (1 +
+  # context_sets) channels; the first set is the one residual latents are relative to): e.g. the
+  # reference lookup's normal and reflected parts and the colour-transferred view
+  # (relight.lookup.CONTEXT_PARTS). They enter the first convolution after the reference map, so a
+  # model of 0 widened to more keeps its function with those input weights at zero (widen_conv_in).
+  context_sets: int = 0
 
   def __post_init__(self):
     if len(self.channels) != len(self.attention_levels):
@@ -79,11 +85,34 @@ class UNetConfig:
 
   @property
   def in_channels(self):
-    return 2 * self.latent_channels + 6 + 1
+    return (2 + self.context_sets) * self.latent_channels + 6 + 1
+
+  @property
+  def cond_channels(self):
+    return (1 + self.context_sets) * self.latent_channels
 
   @property
   def downsampling(self):
     return 2 ** (len(self.channels) - 1)
+
+
+def widens(theirs: UNetConfig, ours: UNetConfig) -> bool:
+  """Whether `ours` is `theirs` with more context sets (and nothing else changed)."""
+  return (ours.context_sets > theirs.context_sets
+          and dataclasses.replace(theirs, context_sets=ours.context_sets) == ours)
+
+
+def widen_conv_in(flat_params: dict, theirs: UNetConfig, ours: UNetConfig) -> dict:
+  """Flat UNet parameters ({"/path": array}) of `theirs` for `ours` (widens(theirs, ours)): the
+  first convolution's kernel gains zero input weights for the new context sets, which come last
+  in its input (MultiviewUNet._forward), so the widened model computes what the old one did."""
+  key = "/conv_in/kernel"
+  kernel = np.asarray(flat_params[key])
+  extra = ours.in_channels - theirs.in_channels
+  if kernel.shape[2] != theirs.in_channels:
+    raise ValueError(f"widen_conv_in: {key} has {kernel.shape[2]} input channels, the config {theirs.in_channels}")
+  pad = np.zeros(kernel.shape[:2] + (extra,) + kernel.shape[3:], kernel.dtype)
+  return dict(flat_params, **{key: np.concatenate([kernel, pad], axis=2)})
 
 
 def timestep_embedding(t, dim, max_period=10000.0):
@@ -291,7 +320,7 @@ class MultiviewUNet(nnx.Module):
     """Predicts the schedule's target (epsilon or v) for every view.
 
     Args:
-      noisy_latents, cond_latents: [B, N, h, w, C].
+      noisy_latents: [B, N, h, w, C]; cond_latents: [B, N, h, w, C * (1 + context_sets)].
       raymaps: [B, N, h, w, 6] (origin, direction) relative to the reference camera.
       reference_map: [B, N, h, w, 1], ones on the (single) reference view.
       timesteps: [B] noise level in [0, 1] (`NoiseSchedule.noise_level`).
@@ -316,7 +345,8 @@ class MultiviewUNet(nnx.Module):
     cfg = self.config
     b, n, h, w, _ = noisy.shape
     fold = lambda a: a.reshape(b * n, *a.shape[2:])
-    x = jnp.concatenate([noisy, cond, raymaps, ref_map], axis=-1)
+    c = cfg.latent_channels
+    x = jnp.concatenate([noisy, cond[..., :c], raymaps, ref_map, cond[..., c:]], axis=-1)
     x = fold(x).astype(dtype)
 
     is_ref = raymap_lib.reference_views(ref_map)  # [B, N]
@@ -328,7 +358,7 @@ class MultiviewUNet(nnx.Module):
     temb = timestep_embedding(t, cfg.channels[0])
     temb = self.time_mlp2(nnx.silu(self.time_mlp1(temb.astype(dtype))))
     if cfg.reference_embedding:
-      temb = temb + self._reference_code(cond, is_ref, drop, dtype)
+      temb = temb + self._reference_code(cond[..., :cfg.latent_channels], is_ref, drop, dtype)
     temb = jnp.repeat(temb, n, axis=0)  # [B*N, temb]
     context = self.pose_encoder(fold(raymaps).astype(dtype))
 

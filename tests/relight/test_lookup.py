@@ -169,6 +169,89 @@ def test_scene_lookup_caches_and_a_scene_without_masks_gets_colour_transfer(tmp_
                              data_lib.color_transferred(arrays.inputs, np.ones(arrays.masks.shape), 0), atol=1e-6)
 
 
+def test_the_lookups_parts_tell_a_mirror_from_a_matte_surface(tmp_path):
+  """With `context` the lookup also gives its parts (CONTEXT_PARTS): the first is the lookup
+  itself, the normal and reflected parts average to it (where nothing is clipped), the last is
+  the colour-transferred view; on the analytic spheres the reflected part is the closer one for
+  the mirror, and much less so for the matte surface: the parts differ by material, which is
+  what a model reading them can learn to weigh."""
+  views = _sphere_views(16, seed=1)
+  masks = np.stack([c for (_, _, c, _, _, _) in views]).astype(np.float64)
+  closer = {}
+  for material, shade in (("mirror", lambda k, n, d: _env(k, d - 2 * np.sum(d * n, -1, keepdims=True) * n)),
+                          ("matte", lambda k, n, d: 0.2 + 0.7 * _env(k, n))):
+    images = [np.where(h[..., None], shade(k, n, d), 0.0) for k, (_, _, _, h, n, d) in enumerate(views)]
+    targets = np.stack([np.where(h[..., None], shade(0, n, d), 0.0) for (_, _, _, h, n, d) in views])
+    _write_scene(tmp_path / material, views, images)
+    colors = baselines.color_transfer(np.stack(images), masks, 0)
+    geometry = lookup.view_geometry(tmp_path / material, SIZE)
+    parts = lookup.reference_lookup(colors, masks, *geometry, 0, context=True)
+    assert parts.shape == colors.shape[:3] + (3 * len(lookup.CONTEXT_PARTS),)
+    out, by_n, by_r, ct = (parts[..., k:k + 3] for k in range(0, 12, 3))
+    np.testing.assert_array_equal(out, lookup.reference_lookup(colors, masks, *geometry, 0))
+    np.testing.assert_array_equal(ct, np.clip(colors, 0, 1))
+    inside = ((by_n > 0) & (by_n < 1) & (by_r > 0) & (by_r < 1)).all(-1)
+    np.testing.assert_allclose((0.5 * (by_n + by_r))[inside], out[inside], atol=1e-12)
+    gain = []
+    for v in range(1, len(views)):
+      where = _interior(masks[v] > 0.999) & geometry[2][v]
+      gain.append(_psnr(by_r[v], targets[v], where) - _psnr(by_n[v], targets[v], where))
+    closer[material] = np.median(gain)
+  # Median dB of the reflected part over the normal one (2026-12-24): mirror 1.84, matte 0.56.
+  # The matte sphere's smooth environments make the two alike; the reference sees half its normals.
+  assert closer["mirror"] > 1.0 and closer["matte"] < closer["mirror"] - 0.8, closer
+
+
+def test_a_widened_unet_computes_what_it_did():
+  """unet.widen_conv_in: a model of context_sets 0 given zero input weights for 3 more sets is
+  the same function, whatever the context latents; other config changes do not widen."""
+  import dataclasses
+  import jax
+  import jax.numpy as jnp
+  from flax import nnx
+  import relight_tiny
+  from relight import export as export_lib, unet as unet_lib
+  theirs = relight_tiny.TINY_UNET
+  ours = dataclasses.replace(theirs, context_sets=3)
+  assert unet_lib.widens(theirs, ours) and not unet_lib.widens(ours, theirs)
+  assert not unet_lib.widens(theirs, dataclasses.replace(ours, head_dim=8))
+  old = unet_lib.MultiviewUNet(theirs, rngs=nnx.Rngs(0))
+  flat = export_lib.flat(nnx.to_pure_dict(nnx.state(old, nnx.Param)))
+  graph, template, rest = nnx.split(nnx.eval_shape(lambda: unet_lib.MultiviewUNet(ours, rngs=nnx.Rngs(1))),
+                                    nnx.Param, ...)
+  new = nnx.merge(graph, export_lib.unflat(nnx.to_pure_dict(template), unet_lib.widen_conv_in(flat, theirs, ours),
+                                           "test"), rest)
+  k = jax.random.split(jax.random.key(0), 5)
+  c = theirs.latent_channels
+  x, cond = jax.random.normal(k[0], (1, 3, 8, 8, c)), jax.random.normal(k[1], (1, 3, 8, 8, c))
+  rays = jax.random.normal(k[2], (1, 3, 8, 8, 6))
+  ref = jnp.zeros((1, 3, 8, 8, 1)).at[:, 0].set(1.0)
+  context = jax.random.normal(k[3], (1, 3, 8, 8, 3 * c))
+  want = old(x, cond, rays, ref, jnp.array([0.6]))
+  got = new(x, jnp.concatenate([cond, context], -1), rays, ref, jnp.array([0.6]))
+  np.testing.assert_allclose(got, want, atol=1e-5)
+  assert float(jnp.abs(want).max()) > 0.01
+
+
+def test_a_records_model_is_read_without_the_active_gin_bindings():
+  """export.model_configs: a field an older record lacks takes the class default, not what a
+  run's gin binds (cpu64_context.gin binds UNetConfig.context_sets = 3 and fine-tunes an export
+  of 0: read under that config, the export looked like a model of 3 and was not widened)."""
+  import dataclasses
+  import gin
+  import relight_tiny
+  from relight import export as export_lib
+  record = {"unet_config": {k: v for k, v in dataclasses.asdict(relight_tiny.TINY_UNET).items() if k != "context_sets"},
+            "vae_config": dataclasses.asdict(relight_tiny.TINY_VAE)}
+  with gin.unlock_config():
+    gin.bind_parameter("UNetConfig.context_sets", 3)
+  try:
+    unet_config, _ = export_lib.model_configs(record, "test")
+  finally:
+    gin.clear_config()
+  assert unet_config.context_sets == 0 and unet_config == relight_tiny.TINY_UNET
+
+
 def _angle_deg(a, b):
   return np.degrees(np.arccos(np.clip(np.sum(a * b, -1), -1.0, 1.0)))
 
@@ -248,6 +331,36 @@ def test_a_model_trained_on_the_lookup_records_it_and_the_cli_conditions_on_it(t
   written = load_split(load_scene(tmp_path / "relit"), "train", color_space="srgb").images
   for v, image in relit.items():  # the CLI looked the scene up as the data path does
     np.testing.assert_allclose(written[v], np.clip((image + 1) / 2, 0, 1), atol=1.5 / 255)
+
+  # The same model reading the lookup's parts too (train.lookup_context_inputs): fine-tuned from
+  # the export above, widened; the wrong lookups and settings are refused.
+  import dataclasses
+  from eval.errors import InputError
+  wide = dataclasses.replace(run["unet_config"], context_sets=3)
+  context_run = dict(run, unet_config=wide, vae_stage=None)
+  with pytest.raises(InputError, match="reference_lookup_inputs"):
+    train.train(tmp_path / "bad", dataset=tiny_dataset, num_devices=1, lookup_context_inputs=True, **context_run)
+  with pytest.raises(InputError, match="context_sets"):
+    train.train(tmp_path / "bad", dataset=tiny_dataset, num_devices=1, reference_lookup_inputs=True,
+                **dict(context_run, unet_config=run["unet_config"]), lookup_context_inputs=True)
+  assert not (tmp_path / "bad").exists()
+  out2 = tmp_path / "context_run"
+  result = train.train(out2, dataset=tiny_dataset, num_devices=1, reference_lookup_inputs=True,
+                       lookup_context_inputs=True, init_from=export, heldout=tiny_dataset, heldout_every=1,
+                       heldout_frames=3, heldout_scenes=2, **context_run)
+  assert result["step"] == 2
+  export2 = cli.export(out2, tmp_path / "export2", steps=1, guidance=1.0)
+  model2 = cli.load_model(export2)
+  assert model2.unet.config.context_sets == 3 and model2.record["lookup_context_inputs"] is True
+  with pytest.raises(ValueError, match="12 lookup channels"):
+    cli.relight_views(model2, arrays.inputs, arrays.camera_to_world, arrays.intrinsics, 0, 3, steps=1,
+                      guidance=1.0, sampler="ddim", masks=arrays.masks, lookup=arrays.lookup)
+  parts = data_lib.load_scene_arrays(scene, model2.image_size, reference_lookup=True, lookup_context=True).lookup
+  np.testing.assert_array_equal(parts[..., :3], arrays.lookup)
+  relit2 = cli.relight_views(model2, arrays.inputs, arrays.camera_to_world, arrays.intrinsics, 0, 3, steps=1,
+                             guidance=1.0, sampler="ddim", masks=arrays.masks, lookup=parts)
+  assert all(np.isfinite(x).all() for x in relit2.values())
+  cli.relight_scene(export2, scene, tmp_path / "relit2", group_size=3, progress=False)
 
 
 def test_a_cache_folder_of_someone_elses_files_is_refused(tmp_path, capsys):
