@@ -120,9 +120,11 @@ def composed_ceiling(model, scenes: list[dict], conditioning_inputs: list[np.nda
 
 def group_lookups(scenes, group_size: int, context: bool = False) -> list[np.ndarray]:
   """Per scene [V, S, S, 3]: each view looked up with its group only, on the hull of the group's
-  masks (relight.lookup.group_lookups): what the model relighting that group is given."""
+  masks (relight.lookup.group_lookups): what the model relighting that group is given. A group of
+  every view is the scene itself: its lookup is the scene's, s["lookup"], already made."""
   from relight import lookup as lookup_lib
-  return [lookup_lib.group_lookups(s["root"], s["inputs"], s["masks"], s["ref"], group_size, context=context)
+  return [s["lookup"] if group_size >= len(s["inputs"]) else
+          lookup_lib.group_lookups(s["root"], s["inputs"], s["masks"], s["ref"], group_size, context=context)
           for s in scenes]
 
 
@@ -218,7 +220,10 @@ def main(argv=None) -> int:
     if uses_lookup and not a.scene_hull:
       t0 = time.perf_counter()
       lookups[n] = group_lookups(scenes, n + 1, context)
-      add("reference lookup, group hulls", n, "-", "-", [x[..., :3] for x in lookups[n]], time.perf_counter() - t0)
+      # A group of every view reuses the scene lookups: their cost is the scene row's.
+      whole = all(n + 1 >= len(s["inputs"]) for s in scenes)
+      add("reference lookup, group hulls", n, "-", "-", [x[..., :3] for x in lookups[n]],
+          lookup_seconds if whole else time.perf_counter() - t0)
     preds, seconds = relight_all(model, scenes, n + 1, steps_list[0], guidance_list[0], a.sampler,
                                  lookups=lookups.get(n))
     add("model", n, steps_list[0], guidance_list[0], preds, seconds)

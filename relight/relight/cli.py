@@ -228,7 +228,8 @@ def relight_views(model: LoadedModel, inputs, camera_to_world, intrinsics, refer
     if lookup is None:
       raise ValueError("this model is conditioned on the reference lookup: pass lookup (relight.lookup.scene_lookup)")
     inputs = np.asarray(lookup, np.float32)
-    channels = 3 * (4 if model.record.get("lookup_context_inputs") else 1)
+    from relight import lookup as lookup_lib
+    channels = lookup_lib.lookup_channels(bool(model.record.get("lookup_context_inputs")))
     if inputs.shape[-1] != channels:
       raise ValueError(f"this model reads {channels} lookup channels, lookup has {inputs.shape[-1]} "
                        "(relight.lookup.scene_lookup's context)")

@@ -100,6 +100,11 @@ def _kernel_mean(queries, keys, values, kappa):
 CONTEXT_PARTS = ("lookup", "normal lookup", "reflected lookup", "colour transfer")
 
 
+def lookup_channels(context: bool) -> int:
+  """Channels of a view's lookup: 3, or 3 per CONTEXT_PARTS with `context`."""
+  return 3 * (len(CONTEXT_PARTS) if context else 1)
+
+
 def reference_lookup(colors, masks, normals, directions, hit, reference: int, kappa: float = KAPPA,
                      prior_weight: float = PRIOR_WEIGHT, detail_sigma: float = DETAIL_SIGMA_PX,
                      detail_gain: float = DETAIL_GAIN, context: bool = False):
@@ -199,7 +204,7 @@ def scene_lookup(scene_root, inputs, masks, reference: int, *, cache_dir=None, v
   if path is not None and path.exists():
     try:
       cached = np.load(path)
-      if cached.shape == np.shape(inputs)[:3] + (3 * (len(CONTEXT_PARTS) if context else 1),):
+      if cached.shape == np.shape(inputs)[:3] + (lookup_channels(context),):
         return cached
     except (OSError, ValueError):
       pass  # a damaged cache file is computed again and replaced
@@ -227,7 +232,7 @@ def group_lookups(scene_root, inputs, masks, reference: int, group_size: int, *,
   float32 in [-1, 1] (the reference as scene_lookup gives it; [V, S, S, 12] with `context`)."""
   from relight.cli import relight_groups
   inputs, masks = np.asarray(inputs), np.asarray(masks)
-  out = np.empty(inputs.shape[:3] + (3 * (len(CONTEXT_PARTS) if context else 1),), np.float32)
+  out = np.empty(inputs.shape[:3] + (lookup_channels(context),), np.float32)
   for group in relight_groups(len(inputs), reference, group_size):
     out[group] = scene_lookup(scene_root, inputs[group], masks[group], reference, cache_dir=cache_dir, views=group,
                               context=context)

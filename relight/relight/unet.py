@@ -88,10 +88,6 @@ class UNetConfig:
     return (2 + self.context_sets) * self.latent_channels + 6 + 1
 
   @property
-  def cond_channels(self):
-    return (1 + self.context_sets) * self.latent_channels
-
-  @property
   def downsampling(self):
     return 2 ** (len(self.channels) - 1)
 
