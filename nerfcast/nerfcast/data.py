@@ -276,6 +276,29 @@ class SceneData:
                                           far[rows])
     return {**rays, "hull_normals": normals.reshape(lead + (3,))}
 
+  def hull_entry_depth(self, rays: dict) -> np.ndarray:
+    """Distance [...] along each of `rays` (narrowed to the hull) to where it enters the hull whose
+    normals `hull_normals` gives (the soft hull, or the carved one where the soft hull is missed);
+    inf where it enters neither."""
+    if self.hull is None:
+      raise ValueError("SceneData.hull_entry_depth: this scene has no visual hull (no masks, or hull_resolution = 0)")
+    lead = rays["near"].shape[:-1]
+    near, far = rays["near"].reshape(-1, 1), rays["far"].reshape(-1, 1)
+    depth = np.full(len(near), np.inf)
+    rows = np.flatnonzero(far[:, 0] > near[:, 0])
+    origins, directions = rays["origins"].reshape(-1, 3), rays["directions"].reshape(-1, 3)
+    args = lambda r: (*self.box(), origins[r], directions[r], near[r], far[r])
+    if self.config.soft_hull_normals:
+      normals, soft = hull_lib.hull_normals(self._soft_hull(), *args(rows), sigma=self.config.soft_hull_sigma,
+                                            return_depth=True)
+      crossed = np.linalg.norm(normals, axis=-1) > 0.5
+      depth[rows[crossed]] = soft[crossed]
+      rows = rows[~crossed]
+    normals, carved = hull_lib.hull_normals(self.hull, *args(rows), return_depth=True)
+    crossed = np.linalg.norm(normals, axis=-1) > 0.5
+    depth[rows[crossed]] = carved[crossed]
+    return depth.reshape(lead)
+
   def _soft_hull(self) -> np.ndarray:
     """The training masks' soft hull (nerfcast.hull.soft_hull) over the carved one: made once."""
     if self._soft_hull_grid is None:

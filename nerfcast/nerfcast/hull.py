@@ -276,8 +276,9 @@ def _trilinear(volume: np.ndarray, idx: np.ndarray) -> np.ndarray:
 
 
 def hull_normals(occupancy, box_min, box_max, origins, directions, near, far, sigma: float = 1.5,
-                 chunk: int = 16384) -> np.ndarray:
-  """Outward unit normals [P, 3] of the smoothed hull where each ray enters it (zero: no entry).
+                 chunk: int = 16384, return_depth: bool = False):
+  """Outward unit normals [P, 3] of the smoothed hull where each ray enters it (zero: no entry);
+  with `return_depth`, also the ray distance [P] to that entry (inf: no entry).
 
   The occupancy [R, R, R] (the carved hull, bool, or `soft_hull`'s coverage) is blurred by a
   Gaussian of `sigma` voxels; a ray enters where the blur first exceeds 1/2, marched from
@@ -297,6 +298,7 @@ def hull_normals(occupancy, box_min, box_max, origins, directions, near, far, si
   near = np.asarray(near, np.float64).reshape(-1)
   far = np.asarray(far, np.float64).reshape(-1)
   out = np.zeros((len(near), 3), np.float32)
+  depth = np.full(len(near), np.inf)
   # The march goes in blocks of a voxel and a half; a ray leaves it at the block where it
   # first crosses, and most cross in the first one or two (hull_intervals' near lies on the
   # grown hull, a voxel out), so the whole march is paid by few rays. Same samples, same result.
@@ -311,10 +313,12 @@ def hull_normals(occupancy, box_min, box_max, origins, directions, near, far, si
       idx = ((pts - lo) / cell - 0.5).reshape(-1, 3)
       inside = (t < far[rows, None]) & (_trilinear(blur, idx).reshape(t.shape) > 0.5)
       hit = inside.any(-1)
-      p = pts[np.arange(len(t)), np.argmax(inside, -1)][hit]
+      first = np.argmax(inside, -1)
+      p = pts[np.arange(len(t)), first][hit]
+      depth[rows[hit]] = t[np.arange(len(t)), first][hit]
       g = _trilinear(grad, (p - lo) / cell - 0.5)
       norm = np.linalg.norm(g, axis=-1, keepdims=True)
       out[rows[hit]] = np.where(norm > 0, -g / np.maximum(norm, 1e-12), 0.0).astype(np.float32)
       # A ray whose interval ends inside this block never crosses later.
       rows = rows[~hit & (t[:, -1] < far[rows])]
-  return out
+  return (out, depth) if return_depth else out

@@ -87,6 +87,14 @@ def export(run, out, *, steps: int | None = None, guidance: float | None = None,
   defaults.
   """
   check_output_dir(out, EXPORT_FILE, overwrite)
+  # A rerun replaces the whole folder (atomic_dir): what else was kept beside an earlier export
+  # (the shipped checkpoint's logs and its earlier runs' folders) would go with it.
+  others = sorted(p.name for p in Path(out).iterdir() if p.name not in (EXPORT_FILE, export_lib.PARAMS_FILE)) \
+      if Path(out).is_dir() else []
+  if others and not overwrite:
+    raise InputError(out, f"holds files besides an export ({', '.join(others[:5])}{', ...' if len(others) > 5 else ''}),"
+                          " which a new export would delete: export to another folder and copy its "
+                          f"{export_lib.PARAMS_FILE} and {EXPORT_FILE} in, or pass --overwrite to replace the folder")
   params, record = _read_run(Path(run))
   if record.get("latent_scale") is None:
     raise InputError(run, "run has not reached a denoiser stage (no latent scale yet)")

@@ -14,6 +14,13 @@ the normal lookup alone 18.92, the reflected-direction lookup alone 19.59; with 
 detail added back (DETAIL_GAIN) 19.90 dB / SSIM 0.737 / LPIPS 0.095 against colour transfer's
 17.94 / 0.693 / 0.103 (docs/relight_train.md, "Reference lookup").
 
+A normal tells how a matte surface is shaded, not what its albedo is: an object of two materials
+read by normal alone mixes them (the demo's red cap and cream body came out pink). So where the
+reference sees a pixel's hull point (projected into it, not hidden behind its own hull depth), the
+normal kernel also weighs the reference's pixels by their chromaticity's closeness to the
+reference's at that point (the albedo guide, CHROMA_SIGMA). Demo scene, 15 views: 20.12 -> 20.82
+dB, LPIPS 0.079 -> 0.068; held-out set 19.90 -> 19.91 (its objects are of one albedo each).
+
 Where the reference sees no similar direction (kernel weight small against `prior_weight`),
 the view keeps its colour-transferred colours; pixels the hull misses keep them too. The
 reference comes back as it is. The model (train.reference_lookup_inputs) conditions on these
@@ -39,19 +46,36 @@ PRIOR_WEIGHT = 1.0  # kernel weight at which the lookup and the view's own colou
 # with it (gain 1: 19.48 / 0.709 / 0.092; sigma 3: 19.85 / 0.735 / 0.096).
 DETAIL_SIGMA_PX = 4.0
 DETAIL_GAIN = 0.5
+# Albedo guide (reference_pixels): where the reference sees a pixel's hull point, the normal kernel
+# also weighs the reference's pixels by how close their chromaticity (rgb / sum, of the colour-
+# transferred reference blurred by 1 px) is to the reference's at that point, a Gaussian of
+# CHROMA_SIGMA. The normal says how a matte surface is shaded, not what its albedo is: an object
+# of two materials read by normal alone mixes them. GUIDE_PRIOR: kernel weight at which the guided
+# and unguided normal means count alike (where no reference pixel of that chromaticity has a
+# similar normal, the unguided one). Measurements: docs/relight_train.md, "Reference lookup".
+CHROMA_SIGMA = 0.05
+GUIDE_PRIOR = 1.0
+VISIBLE_TOLERANCE_VOXELS = 1.5  # a point this far behind the reference's own hull depth is still seen
 MAX_KEYS = 4096  # reference pixels read at most (a 512 px reference is subsampled evenly)
 QUERY_CHUNK = 8192
 
 
-def view_geometry(scene, image_size: int, views=None):
-  """(normals, directions, hit) of every training view at `image_size`, or None without masks.
+def view_geometry(scene, image_size: int, views=None, reference: int | None = None):
+  """(normals, directions, hit) of every training view at `image_size`, or None without masks;
+  with `reference`, (normals, directions, hit, reference_pixels).
 
   scene: an eval.scene.Scene or its folder. views: training-view indices (the reference among
   them) whose masks alone carve the hull, and whose geometry comes back in that order; None: all.
   normals, directions [V, S, S, 3] unit (world
   space; the hull's outward normal where the pixel's ray enters it), hit [V, S, S] bool (the
   ray enters the hull and has a normal). Pixel blocks of a larger scene are averaged.
+  reference: the index (among the returned views) of the view whose pixels reference_pixels
+  [V, S, S, 2] gives: where each pixel's hull point (the ray's entry) projects in that view at
+  `image_size`, (x, y) with pixel (i, j) covering [j, j + 1) x [i, i + 1); NaN where the
+  reference does not see that point (hidden behind its own hull depth by more than
+  VISIBLE_TOLERANCE_VOXELS, outside its image, or the ray enters no hull).
   """
+  from eval import cameras
   from nerfcast import data as nerf_data
   quiet = logging.getLogger(nerf_data.__name__)
   level = quiet.level
@@ -72,9 +96,30 @@ def view_geometry(scene, image_size: int, views=None):
   f = h // image_size
   pool = lambda x: x.reshape(v, image_size, f, image_size, f, -1).mean(axis=(2, 4))
   hit = pool((np.linalg.norm(normals, axis=-1, keepdims=True) > 0.5).astype(np.float64))[..., 0] > 0.999
-  normals, directions = pool(normals), pool(directions)
   unit = lambda x: x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
-  return unit(normals).astype(np.float32), unit(directions).astype(np.float32), hit
+  geometry = unit(pool(normals)).astype(np.float32), unit(pool(directions)).astype(np.float32), hit
+  if reference is None:
+    return geometry
+  depth = data.hull_entry_depth(rays).reshape(v, h, w, 1)
+  entered = pool(np.isfinite(depth).astype(np.float64))[..., 0] > 0.999
+  points = pool(np.asarray(rays["origins"], np.float64) + np.where(np.isfinite(depth), depth, 0.0) * directions)
+  split = data.train_split
+  lo, hi = data.box()
+  tolerance = VISIBLE_TOLERANCE_VOXELS * float(np.max((np.asarray(hi) - np.asarray(lo)) / data.config.hull_resolution))
+  intrinsics = np.asarray(split.intrinsics[reference], np.float64).copy()
+  intrinsics[:2, :] *= image_size / w
+  project = lambda p: cameras.project_points(intrinsics, split.camera_to_world[reference], p.reshape(-1, 3))
+  _, ref_depth = project(points[reference])
+  ref_depth = np.where(entered[reference].ravel(), ref_depth, np.inf).reshape(image_size, image_size)
+  pixels = np.full((v, image_size, image_size, 2), np.nan, np.float32)
+  for i in range(v):
+    xy, z = project(points[i])
+    col, row = np.floor(xy[:, 0]).astype(np.int64), np.floor(xy[:, 1]).astype(np.int64)
+    inside = entered[i].ravel() & (z > 0) & (col >= 0) & (col < image_size) & (row >= 0) & (row < image_size)
+    seen = np.zeros_like(inside)
+    seen[inside] = z[inside] <= ref_depth[row[inside], col[inside]] + tolerance
+    pixels[i].reshape(-1, 2)[seen] = xy[seen]
+  return geometry + (pixels,)
 
 
 def reflected(directions, normals):
@@ -82,11 +127,23 @@ def reflected(directions, normals):
   return directions - 2.0 * np.sum(directions * normals, -1, keepdims=True) * normals
 
 
-def _kernel_mean(queries, keys, values, kappa):
-  """Von Mises-weighted mean of values [K, C] at queries [Q, 3] -> (mean [Q, C], weight [Q, 1])."""
+def chromaticity(colors):
+  """rgb / (r + g + b) [..., 3] of colours [..., 3] in [0, 1] (sums under 0.05, near black, count as 0.05)."""
+  return colors / np.maximum(colors.sum(-1, keepdims=True), 0.05)
+
+
+def _kernel_mean(queries, keys, values, kappa, guide=None):
+  """Von Mises-weighted mean of values [K, C] at queries [Q, 3] -> (mean [Q, C], weight [Q, 1]).
+
+  guide: (query_chroma [Q, 3], guided [Q] bool, key_chroma [K, 3], sigma): the weights of the
+  guided queries also fall off as a Gaussian of sigma in chromaticity distance."""
   means, weights = [], []
   for start in range(0, len(queries), QUERY_CHUNK):
     w = np.exp(kappa * (queries[start:start + QUERY_CHUNK] @ keys.T - 1.0))
+    if guide is not None:
+      query_chroma, guided, key_chroma, sigma = guide
+      d2 = np.sum((query_chroma[start:start + QUERY_CHUNK, None, :] - key_chroma[None]) ** 2, -1)
+      w = w * np.where(guided[start:start + QUERY_CHUNK, None], np.exp(-d2 / (2.0 * sigma * sigma)), 1.0)
     total = w.sum(1, keepdims=True)
     means.append((w @ values) / np.maximum(total, 1e-30))
     weights.append(total)
@@ -107,7 +164,8 @@ def lookup_channels(context: bool) -> int:
 
 def reference_lookup(colors, masks, normals, directions, hit, reference: int, kappa: float = KAPPA,
                      prior_weight: float = PRIOR_WEIGHT, detail_sigma: float = DETAIL_SIGMA_PX,
-                     detail_gain: float = DETAIL_GAIN, context: bool = False):
+                     detail_gain: float = DETAIL_GAIN, context: bool = False, reference_pixels=None,
+                     chroma_sigma: float = CHROMA_SIGMA):
   """Every view's foreground read from the reference's (see module doc).
 
   colors [V, S, S, 3] in [0, 1] (the colour-transferred views: what a pixel keeps where the
@@ -115,6 +173,8 @@ def reference_lookup(colors, masks, normals, directions, hit, reference: int, ka
   unit, hit [V, S, S] bool (view_geometry). -> [V, S, S, 3] in [0, 1]; view `reference` and
   the background unchanged. detail_sigma, detail_gain: the view's own detail added back (see
   DETAIL_SIGMA_PX); gain 0 leaves it out. context: [V, S, S, 12], the CONTEXT_PARTS.
+  reference_pixels [V, S, S, 2] (view_geometry with `reference`): the albedo guide of the normal
+  kernel (CHROMA_SIGMA; None or chroma_sigma 0: none).
   """
   colors = np.asarray(colors, np.float64)
   masks = np.clip(np.asarray(masks, np.float64), 0.0, 1.0)
@@ -130,6 +190,11 @@ def reference_lookup(colors, masks, normals, directions, hit, reference: int, ka
   keys = keys[np.linspace(0, len(keys) - 1, min(len(keys), MAX_KEYS)).round().astype(int)]
   ref_n, ref_r = normals[reference].reshape(-1, 3)[keys], refl[reference].reshape(-1, 3)[keys]
   ref_c = colors[reference].reshape(-1, 3)[keys]
+  if reference_pixels is not None and chroma_sigma > 0:
+    from relight.conditioning import masked_blur
+    ref_chroma = chromaticity(np.asarray(masked_blur(colors[reference:reference + 1], masks[reference:reference + 1],
+                                                     1.0), np.float64)[0])
+    key_chroma = ref_chroma.reshape(-1, 3)[keys]
   others = np.arange(len(colors)) != reference
   detail = np.zeros_like(colors)
   if detail_gain > 0 and others.any():
@@ -143,6 +208,14 @@ def reference_lookup(colors, masks, normals, directions, hit, reference: int, ka
     if not where.any():
       continue
     by_n, _ = _kernel_mean(normals[v][where], ref_n, ref_c, kappa)
+    if reference_pixels is not None and chroma_sigma > 0:
+      xy = reference_pixels[v][where]
+      seen = np.all(np.isfinite(xy), -1)
+      col, row = (np.where(seen[:, None], xy, 0.0).astype(np.int64)).T
+      seen &= masks[reference][row, col] > 0.99  # the point lies on the reference's object, not its edge
+      guided, w_g = _kernel_mean(normals[v][where], ref_n, ref_c, kappa, (ref_chroma[row, col], seen, key_chroma,
+                                                                           chroma_sigma))
+      by_n = np.where(seen[:, None], (w_g * guided + GUIDE_PRIOR * by_n) / (w_g + GUIDE_PRIOR), by_n)
     by_r, w_r = _kernel_mean(refl[v][where], ref_r, ref_c, kappa)
     # Trust follows the reflected lookup's weight (min(w_n, w_r) trusted the normal lookup less and
     # kept more colour transfer: 19.47 dB against 19.83 on the held-out set).
@@ -154,7 +227,7 @@ def reference_lookup(colors, masks, normals, directions, hit, reference: int, ka
   return finish()
 
 
-CACHE_VERSION = 2
+CACHE_VERSION = 3  # 3: the albedo guide
 # Written first into a cache folder: a folder holding other files than ours is refused, never written into.
 CACHE_MARKER = "relight_lookup_cache.json"
 
@@ -173,7 +246,7 @@ def _cache_file(cache_dir, scene_root: Path, image_size: int, views=None, contex
   import hashlib
   stat = (scene_root / "scene.json").stat()
   key = json.dumps([str(scene_root.resolve()), image_size, KAPPA, PRIOR_WEIGHT, MAX_KEYS, DETAIL_SIGMA_PX,
-                    DETAIL_GAIN, CACHE_VERSION,
+                    DETAIL_GAIN, CHROMA_SIGMA, GUIDE_PRIOR, VISIBLE_TOLERANCE_VOXELS, CACHE_VERSION,
                     stat.st_size, stat.st_mtime_ns] + ([] if views is None else [[int(v) for v in views]])
                    + (["context"] if context else []))
   return Path(cache_dir) / f"{scene_root.name}-{hashlib.sha1(key.encode()).hexdigest()[:16]}.npy"
@@ -209,11 +282,13 @@ def scene_lookup(scene_root, inputs, masks, reference: int, *, cache_dir=None, v
     except (OSError, ValueError):
       pass  # a damaged cache file is computed again and replaced
   colors = (data_lib.color_transferred(np.asarray(inputs), masks, local_reference).astype(np.float64) + 1.0) / 2.0
-  geometry = view_geometry(scene_root, size, views)
+  geometry = view_geometry(scene_root, size, views, reference=local_reference)
   if geometry is None:
     looked_up = np.concatenate([colors] * len(CONTEXT_PARTS), -1) if context else colors
   else:
-    looked_up = reference_lookup(colors, masks, *geometry, local_reference, context=context)
+    normals, directions, hit, reference_pixels = geometry
+    looked_up = reference_lookup(colors, masks, normals, directions, hit, local_reference, context=context,
+                                 reference_pixels=reference_pixels)
   out = (looked_up * 2.0 - 1.0).astype(np.float32)
   if path is not None:
     claim_cache(path.parent)

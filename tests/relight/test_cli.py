@@ -1,5 +1,6 @@
 """The relight CLI: any N in groups that all include the reference; lit-alike
 scenes are skipped with a message; export/load of an inference checkpoint."""
+import json
 import numpy as np
 import pytest
 
@@ -121,6 +122,24 @@ def test_export_keys_match_list_indices_after_orbax():
   np.testing.assert_array_equal(tree["down"][1]["w"], [2.0, 2.0, 2.0])
   with pytest.raises(Exception, match="lacks or mis-shapes"):
     export_lib.unflat({"down": {0: {"w": np.zeros(5)}}}, export_lib.flat(restored), "ckpt")
+
+
+def test_a_new_export_keeps_what_was_kept_beside_an_earlier_one(tiny_run, tmp_path):
+  """A rerun of export replaces an export folder whole: one that also holds other files (the
+  shipped checkpoint keeps its logs and earlier runs' folders beside its weights) is refused,
+  naming them, and left as it was; a bare export is replaced; --overwrite replaces either."""
+  from eval.errors import InputError
+  out = cli.export(tiny_run.dir, tmp_path / "e")
+  cli.export(tiny_run.dir, out, steps=2, guidance=1.0)  # a finished export alone: replaced
+  assert json.loads((out / cli.EXPORT_FILE).read_text())["inference"]["steps"] == 2
+  (out / "earlier").mkdir()
+  (out / "earlier" / "log.txt").write_text("ours")
+  before = (out / cli.EXPORT_FILE).read_text()
+  with pytest.raises(InputError, match="earlier"):
+    cli.export(tiny_run.dir, out)
+  assert (out / "earlier" / "log.txt").read_text() == "ours" and (out / cli.EXPORT_FILE).read_text() == before
+  cli.export(tiny_run.dir, out, overwrite=True)
+  assert not (out / "earlier").exists()
 
 
 def test_change_blur_is_recorded_applied_to_the_change_and_validated(tiny_run, tmp_path):

@@ -135,6 +135,11 @@ def test_lookup_keeps_views_it_cannot_read_and_survives_degenerate_geometry():
   hit[:] = True  # claimed hits with zero normals: weights underflow, nothing is NaN
   out = lookup.reference_lookup(colors, masks, normals, directions, hit, 1)
   assert np.isfinite(out).all()
+  for pixel in (0.0, np.nan):  # every point seen at the reference's corner, or none seen
+    guide = np.full((3, 8, 8, 2), pixel)
+    guided = lookup.reference_lookup(colors, masks, normals, directions, hit, 1, reference_pixels=guide,
+                                     chroma_sigma=1e-3)  # weights that underflow fall back to the unguided mean
+    np.testing.assert_allclose(guided, out, atol=1e-6)
   empty_ref = masks.copy()
   empty_ref[2] = 0
   np.testing.assert_array_equal(lookup.reference_lookup(colors, empty_ref, normals, directions, hit, 2), colors)
@@ -386,3 +391,56 @@ def test_a_cache_folder_of_someone_elses_files_is_refused(tmp_path, capsys):
   ours = lookup.main(["--dataset", str(ds), "--image-size", "16", "--cache", str(tmp_path / "ours")])
   assert ours == 0 and (tmp_path / "ours" / lookup.CACHE_MARKER).exists()
   assert lookup.main(["--dataset", str(ds), "--image-size", "16", "--cache", str(tmp_path / "ours")]) == 0
+
+
+def _stripes(n):
+  """A matte albedo [..., 3] in longitude stripes of 30 degrees about z (red and cream), of the
+  surface point (on a sphere, of its exact normal n [..., 3])."""
+  red = np.sin(6.0 * np.arctan2(n[..., 1], n[..., 0]))[..., None] > 0
+  return np.where(red, np.array([0.8, 0.25, 0.2]), np.array([0.85, 0.8, 0.6]))
+
+
+def test_the_albedo_guide_projects_hull_points_into_the_reference_and_keeps_albedo_edges(tmp_path):
+  """view_geometry(reference=): each pixel's hull point projected into the reference, where the
+  reference sees it, agrees with the exact sphere's; points the reference cannot see (its far
+  side) come back NaN, those it faces do not. On a striped matte sphere the 18-degree normal kernel mixes stripes of 30
+  degrees; guided by the reference's chromaticity at the seen point (CHROMA_SIGMA) it keeps
+  them, and changes nothing where the reference does not see the point."""
+  views = _sphere_views(16, seed=2)
+  shade = lambda k, n: _stripes(n) * (0.3 + 0.7 * _env(k, n))
+  images = [np.where(h[..., None], shade(k, n), 0.0) for k, (_, _, _, h, n, _) in enumerate(views)]
+  targets = np.stack([np.where(h[..., None], shade(0, n), 0.0) for (_, _, _, h, n, _) in views])
+  _write_scene(tmp_path / "s", views, images)
+  normals, directions, hit, pixels = lookup.view_geometry(tmp_path / "s", SIZE, reference=0)
+  intr, c2w = views[0][0], views[0][1]
+  exact = np.stack([n for (_, _, _, _, n, _) in views])
+  seen = np.isfinite(pixels).all(-1)
+  facing = np.sum(exact * (c2w[:3, 3] - RADIUS * exact), -1) / np.linalg.norm(c2w[:3, 3] - RADIUS * exact, axis=-1)
+  xy, _ = cameras.project_points(intr.matrix(), c2w, (RADIUS * exact).reshape(-1, 3))
+  xy = xy.reshape(exact.shape[:3] + (2,))
+  inner = np.stack([_interior(v[3]) for v in views]) & hit
+  # Near the reference's silhouette the hull's wedges stand up to 0.3 in front of the sphere and
+  # hide points it does see (a pixel's points facing it at 0.3-0.7 are seen at 60-80%): the guide
+  # is for what the reference faces.
+  front, back = inner & (facing > 0.7), inner & (facing < -0.3)
+  assert seen[front].mean() > 0.9 and seen[back].mean() < 0.05, (seen[front].mean(), seen[back].mean())
+  offset = np.linalg.norm(pixels[front & seen] - xy[front & seen], axis=-1)
+  assert np.median(offset) < 1.0 and np.percentile(offset, 90) < 2.0, np.percentile(offset, [50, 90])
+  np.testing.assert_array_equal(seen[0], hit[0] & np.isfinite(pixels[0]).all(-1))
+
+  masks = np.stack([c for (_, _, c, _, _, _) in views]).astype(np.float64)
+  colors = baselines.color_transfer(np.stack(images), masks, 0)
+  plain = lookup.reference_lookup(colors, masks, normals, directions, hit, 0)
+  guided = lookup.reference_lookup(colors, masks, normals, directions, hit, 0, reference_pixels=pixels)
+  np.testing.assert_array_equal(lookup.reference_lookup(colors, masks, normals, directions, hit, 0,
+                                                        reference_pixels=pixels, chroma_sigma=0.0), plain)
+  assert np.isfinite(guided).all()
+  np.testing.assert_array_equal(guided[0], plain[0])
+  np.testing.assert_array_equal(guided[~seen], plain[~seen])
+  gains = []
+  for v in range(1, len(views)):
+    where = _interior(masks[v] > 0.999) & hit[v] & seen[v]
+    if where.sum() >= 10:  # views that share enough surface with the reference
+      gains.append(_psnr(guided[v], targets[v], where) - _psnr(plain[v], targets[v], where))
+  # dB gained on the seen pixels (2026-12-24: median 2.4 over 6 views, the least 0.9)
+  assert len(gains) >= 4 and np.median(gains) > 1.0 and min(gains) > 0, np.round(gains, 2)
