@@ -257,47 +257,37 @@ class SceneData:
 
   def _add_hull_normals(self, rays: dict) -> dict:
     """Rays [..., ] already narrowed to the hull, plus their `hull_normals` [..., 3]."""
+    return {**rays, "hull_normals": self.hull_entry(rays)[0]}
+
+  def hull_entry(self, rays: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(normals [..., 3], depth [...]) of `rays` (narrowed to the hull) where each enters the
+    hull: the soft hull's, or the carved one's where a ray misses the soft hull (or with
+    soft_hull_normals off). normals: unit outward, zero where the ray enters neither; depth: the
+    ray distance to the entry, inf exactly where the normal is zero."""
+    if self.hull is None:
+      raise ValueError("SceneData.hull_entry: this scene has no visual hull (no masks, or hull_resolution = 0)")
     lead = rays["near"].shape[:-1]
     near, far = rays["near"].reshape(-1, 1), rays["far"].reshape(-1, 1)
-    hit = far[:, 0] > near[:, 0]
-    normals = np.zeros((len(hit), 3), np.float32)
-    rows = np.flatnonzero(hit)
+    normals = np.zeros((len(near), 3), np.float32)
+    depth = np.full(len(near), np.inf)
+    rows = np.flatnonzero(far[:, 0] > near[:, 0])
     origins, directions = rays["origins"].reshape(-1, 3), rays["directions"].reshape(-1, 3)
+    march = lambda occupancy, r, **kw: hull_lib.hull_normals(occupancy, *self.box(), origins[r], directions[r],
+                                                             near[r], far[r], return_depth=True, **kw)
     if self.config.soft_hull_normals:
-      soft = hull_lib.hull_normals(self._soft_hull(), *self.box(), origins[rows], directions[rows], near[rows],
-                                   far[rows], sigma=self.config.soft_hull_sigma)
+      soft, soft_depth = march(self._soft_hull(), rows, sigma=self.config.soft_hull_sigma)
       crossed = np.linalg.norm(soft, axis=-1) > 0.5
       normals[rows[crossed]] = soft[crossed]
+      depth[rows[crossed]] = soft_depth[crossed]
       log.info("hull normals: %.1f%% of the rays from the soft hull, the rest from the carved one",
                100 * crossed.mean() if len(crossed) else 0.0)
       # A ray that grazes the carved hull may miss the soft one, inside it: the carved hull's normal.
       rows = rows[~crossed]
-    normals[rows] = hull_lib.hull_normals(self.hull, *self.box(), origins[rows], directions[rows], near[rows],
-                                          far[rows])
-    return {**rays, "hull_normals": normals.reshape(lead + (3,))}
-
-  def hull_entry_depth(self, rays: dict) -> np.ndarray:
-    """Distance [...] along each of `rays` (narrowed to the hull) to where it enters the hull whose
-    normals `hull_normals` gives (the soft hull, or the carved one where the soft hull is missed);
-    inf where it enters neither."""
-    if self.hull is None:
-      raise ValueError("SceneData.hull_entry_depth: this scene has no visual hull (no masks, or hull_resolution = 0)")
-    lead = rays["near"].shape[:-1]
-    near, far = rays["near"].reshape(-1, 1), rays["far"].reshape(-1, 1)
-    depth = np.full(len(near), np.inf)
-    rows = np.flatnonzero(far[:, 0] > near[:, 0])
-    origins, directions = rays["origins"].reshape(-1, 3), rays["directions"].reshape(-1, 3)
-    args = lambda r: (*self.box(), origins[r], directions[r], near[r], far[r])
-    if self.config.soft_hull_normals:
-      normals, soft = hull_lib.hull_normals(self._soft_hull(), *args(rows), sigma=self.config.soft_hull_sigma,
-                                            return_depth=True)
-      crossed = np.linalg.norm(normals, axis=-1) > 0.5
-      depth[rows[crossed]] = soft[crossed]
-      rows = rows[~crossed]
-    normals, carved = hull_lib.hull_normals(self.hull, *args(rows), return_depth=True)
-    crossed = np.linalg.norm(normals, axis=-1) > 0.5
-    depth[rows[crossed]] = carved[crossed]
-    return depth.reshape(lead)
+    carved, carved_depth = march(self.hull, rows)
+    normals[rows] = carved
+    crossed = np.linalg.norm(carved, axis=-1) > 0.5
+    depth[rows[crossed]] = carved_depth[crossed]
+    return normals.reshape(lead + (3,)), depth.reshape(lead)
 
   def _soft_hull(self) -> np.ndarray:
     """The training masks' soft hull (nerfcast.hull.soft_hull) over the carved one: made once."""

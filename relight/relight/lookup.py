@@ -85,24 +85,23 @@ def view_geometry(scene, image_size: int, views=None, reference: int | None = No
     data = nerf_data.SceneData(folder, nerf_data.DataConfig(), load_test=False, train_views=views)
     if data.hull is None:
       return None
-    data.set_hull_normals(True)
+    rays = data.train.rays
+    normals, depth = data.hull_entry(rays)  # one march gives both; depth is finite where a normal is
   finally:
     quiet.setLevel(level)
-  rays = data.train.rays
-  normals, directions = np.asarray(rays["hull_normals"], np.float64), np.asarray(rays["directions"], np.float64)
+  normals, directions = np.asarray(normals, np.float64), np.asarray(rays["directions"], np.float64)
   v, h, w = normals.shape[:3]
   if h != w or h % image_size:
     raise ValueError(f"views of {w}x{h} cannot be box-averaged to {image_size} px")
   f = h // image_size
   pool = lambda x: x.reshape(v, image_size, f, image_size, f, -1).mean(axis=(2, 4))
-  hit = pool((np.linalg.norm(normals, axis=-1, keepdims=True) > 0.5).astype(np.float64))[..., 0] > 0.999
+  entered = np.linalg.norm(normals, axis=-1, keepdims=True) > 0.5  # [V, H, W, 1]
+  hit = pool(entered.astype(np.float64))[..., 0] > 0.999
   unit = lambda x: x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
   geometry = unit(pool(normals)).astype(np.float32), unit(pool(directions)).astype(np.float32), hit
   if reference is None:
     return geometry
-  depth = data.hull_entry_depth(rays).reshape(v, h, w, 1)
-  entered = pool(np.isfinite(depth).astype(np.float64))[..., 0] > 0.999
-  points = pool(np.asarray(rays["origins"], np.float64) + np.where(np.isfinite(depth), depth, 0.0) * directions)
+  points = pool(np.asarray(rays["origins"], np.float64) + np.where(entered, depth[..., None], 0.0) * directions)
   split = data.train_split
   lo, hi = data.box()
   tolerance = VISIBLE_TOLERANCE_VOXELS * float(np.max((np.asarray(hi) - np.asarray(lo)) / data.config.hull_resolution))
@@ -110,12 +109,12 @@ def view_geometry(scene, image_size: int, views=None, reference: int | None = No
   intrinsics[:2, :] *= image_size / w
   project = lambda p: cameras.project_points(intrinsics, split.camera_to_world[reference], p.reshape(-1, 3))
   _, ref_depth = project(points[reference])
-  ref_depth = np.where(entered[reference].ravel(), ref_depth, np.inf).reshape(image_size, image_size)
+  ref_depth = np.where(hit[reference].ravel(), ref_depth, np.inf).reshape(image_size, image_size)
   pixels = np.full((v, image_size, image_size, 2), np.nan, np.float32)
   for i in range(v):
     xy, z = project(points[i])
     col, row = np.floor(xy[:, 0]).astype(np.int64), np.floor(xy[:, 1]).astype(np.int64)
-    inside = entered[i].ravel() & (z > 0) & (col >= 0) & (col < image_size) & (row >= 0) & (row < image_size)
+    inside = hit[i].ravel() & (z > 0) & (col >= 0) & (col < image_size) & (row >= 0) & (row < image_size)
     seen = np.zeros_like(inside)
     seen[inside] = z[inside] <= ref_depth[row[inside], col[inside]] + tolerance
     pixels[i].reshape(-1, 2)[seen] = xy[seen]
@@ -135,15 +134,15 @@ def chromaticity(colors):
 def _kernel_mean(queries, keys, values, kappa, guide=None):
   """Von Mises-weighted mean of values [K, C] at queries [Q, 3] -> (mean [Q, C], weight [Q, 1]).
 
-  guide: (query_chroma [Q, 3], guided [Q] bool, key_chroma [K, 3], sigma): the weights of the
-  guided queries also fall off as a Gaussian of sigma in chromaticity distance."""
+  guide: (query_chroma [Q, 3], key_chroma [K, 3], sigma): the weights also fall off as a Gaussian
+  of sigma in chromaticity distance."""
   means, weights = [], []
   for start in range(0, len(queries), QUERY_CHUNK):
     w = np.exp(kappa * (queries[start:start + QUERY_CHUNK] @ keys.T - 1.0))
     if guide is not None:
-      query_chroma, guided, key_chroma, sigma = guide
+      query_chroma, key_chroma, sigma = guide
       d2 = np.sum((query_chroma[start:start + QUERY_CHUNK, None, :] - key_chroma[None]) ** 2, -1)
-      w = w * np.where(guided[start:start + QUERY_CHUNK, None], np.exp(-d2 / (2.0 * sigma * sigma)), 1.0)
+      w = w * np.exp(-d2 / (2.0 * sigma * sigma))
     total = w.sum(1, keepdims=True)
     means.append((w @ values) / np.maximum(total, 1e-30))
     weights.append(total)
@@ -210,12 +209,14 @@ def reference_lookup(colors, masks, normals, directions, hit, reference: int, ka
     by_n, _ = _kernel_mean(normals[v][where], ref_n, ref_c, kappa)
     if reference_pixels is not None and chroma_sigma > 0:
       xy = reference_pixels[v][where]
-      seen = np.all(np.isfinite(xy), -1)
-      col, row = (np.where(seen[:, None], xy, 0.0).astype(np.int64)).T
-      seen &= masks[reference][row, col] > 0.99  # the point lies on the reference's object, not its edge
-      guided, w_g = _kernel_mean(normals[v][where], ref_n, ref_c, kappa, (ref_chroma[row, col], seen, key_chroma,
-                                                                           chroma_sigma))
-      by_n = np.where(seen[:, None], (w_g * guided + GUIDE_PRIOR * by_n) / (w_g + GUIDE_PRIOR), by_n)
+      seen = np.flatnonzero(np.all(np.isfinite(xy), -1))
+      col, row = xy[seen].astype(np.int64).T
+      on_object = masks[reference][row, col] > 0.99  # the point lies on the reference's object, not its edge
+      seen, col, row = seen[on_object], col[on_object], row[on_object]
+      if len(seen):
+        guided, w_g = _kernel_mean(normals[v][where][seen], ref_n, ref_c, kappa,
+                                   (ref_chroma[row, col], key_chroma, chroma_sigma))
+        by_n[seen] = (w_g * guided + GUIDE_PRIOR * by_n[seen]) / (w_g + GUIDE_PRIOR)
     by_r, w_r = _kernel_mean(refl[v][where], ref_r, ref_c, kappa)
     # Trust follows the reflected lookup's weight (min(w_n, w_r) trusted the normal lookup less and
     # kept more colour transfer: 19.47 dB against 19.83 on the held-out set).
