@@ -2,7 +2,7 @@
 
   python bench/bench_relight_quality.py --checkpoint relight/checkpoints/cpu64 \
       [--heldout DIR] [--group-sizes 1 2 4 8] [--steps 1 4 20] [--guidance 1 2] \
-      [--change-blur-px 2 3] [--out runs/bench_relight_quality] [--quick]
+      [--change-blur-px 2 3] [--out runs/bench_relight_quality] [--quick] [--prior]
 
 The held-out set (unless --heldout names one) is rendered once by datagen from
 gin_configs/datagen/heldout_relight.gin into OUT/heldout: 4 procedural objects of a
@@ -25,7 +25,12 @@ the group's own masks, printed beside it as "reference lookup, group hulls" (--s
 hull of all the scene's views at every N, the "reference lookup (no model)" row). Then the sampler steps and
 guidance scales at the largest N with their seconds (error against run time), and with
 --change-blur-px the largest N with each view's change over its conditioning image low-passed
-inside the mask (relight.conditioning.low_passed_change) by each sigma.
+inside the mask (relight.conditioning.low_passed_change) by each sigma. With --prior, the
+path of relight.cli --prior as launch.demo runs it: each scene's raw views reconstructed with
+appearance embeddings (fitted once into OUT/priors), its renders of the training views under the
+reference's light guiding the lookup on the scene's hull, and the model relighting groups of the
+largest N on it ("reference lookup + prior", "model + prior"), beside the model on the scene-hull
+lookup without it ("model (scene hull)").
 """
 from __future__ import annotations
 
@@ -128,6 +133,40 @@ def group_lookups(scenes, group_size: int, context: bool = False) -> list[np.nda
           for s in scenes]
 
 
+PRIOR_STEPS, PRIOR_BATCH = 600, 1024  # launch.demo's reconstruction budget
+
+
+def fit_priors(folder: Path, scene_paths) -> None:
+  """Each held-out scene's prior, fitted once into folder/<scene>/ (resumable steps): its raw views
+  reconstructed with appearance embeddings (launch.demo's baseline run), rendered at its training
+  views under the reference's embedding (nerfcast.render_cli --training_views). Run before this
+  process starts JAX: the steps are subprocesses."""
+  from launch.steps import python_module, run_step
+  for path in scene_paths:
+    job = folder / path.name
+    run = job / "run"
+    job.mkdir(parents=True, exist_ok=True)
+    run_step(job, "prior", python_module(
+        "nerfcast.train", "--scene", path, "--out", run, "--no_progress", "--gin_configs",
+        ROOT / "gin_configs/nerfcast/cpu_small.gin", ROOT / "gin_configs/nerfcast/appearance_embedding.gin",
+        "--gin_bindings", f"TrainConfig.max_steps = {PRIOR_STEPS}", f"TrainConfig.batch_size = {PRIOR_BATCH}",
+        "TrainConfig.eval_at_end = False"))
+    run_step(job, "render_prior", python_module("nerfcast.render_cli", "--run", run, "--scene", path,
+                                                "--out", run / "render", "--turntable_frames", 0, "--training_views"),
+             outputs=[run / "render" / "train_preds"])
+
+
+def read_prior_images(folder: Path, scene: dict, image_size: int) -> np.ndarray:
+  """A held-out scene's prior (fit_priors) at the model's size: [V, S, S, 3] in [0, 1]."""
+  from relight import cli as relight_cli
+  from relight import data as data_lib
+  from eval.scene import load_scene, load_split
+  split = load_split(load_scene(scene["root"]), "train")
+  images = relight_cli.read_prior(folder / scene["name"] / "run" / "render" / "train_preds", split.names,
+                                  split.width, split.height)
+  return np.clip(data_lib.box_downsample(images, image_size), 0.0, 1.0)
+
+
 def relight_all(model, scenes, group_size, steps, guidance, sampler,
                 change_blur_px=None, lookups=None) -> tuple[list[np.ndarray], float]:
   """lookups: per scene, the conditioning lookups (None: the scene-hull ones, s["lookup"])."""
@@ -161,6 +200,10 @@ def main(argv=None) -> int:
   p.add_argument("--scene-hull", action="store_true",
                  help="every group's lookup reads the hull of all the scene's views (default: of the group's own)")
   p.add_argument("--quick", action="store_true", help="N = 1 and 8 only, the default steps only")
+  p.add_argument("--prior", action="store_true",
+                 help="also the rows guided by a prior (relight.cli --prior): each held-out scene's raw views "
+                      "reconstructed with appearance embeddings as launch.demo does (OUT/priors, fitted once, "
+                      "about 2-3 min a scene on 2 cores), rendered at its training views")
   p.add_argument("--overwrite", action="store_true", help="write into an existing --out that is not this bench's folder")
   a = p.parse_args(argv)
   # New, empty, or this bench's own folder (its rendered held-out set is reused): never someone else's files.
@@ -170,16 +213,27 @@ def main(argv=None) -> int:
     claim_output_dir(a.out, BENCH_MARKERS, a.overwrite, {"command": "bench_relight_quality"})
   if run_cli(claim):
     return 2
+  heldout = a.heldout or render_heldout(a.out / "heldout")
+  if a.prior:
+    from relight import data as data_lib
+    record = Path(a.checkpoint) / "relight_export.json"  # an export's record, read before minutes of fitting
+    if record.is_file() and not json.loads(record.read_text()).get("reference_lookup_inputs"):
+      print(f"error: {a.checkpoint}: --prior guides the reference lookup; this model does not read one",
+            file=sys.stderr)
+      return 2
+    fit_priors(a.out / "priors", data_lib.dataset_scene_paths(heldout))
   from relight import cli as relight_cli
   from relight import baselines
   from relight.heldout import to_unit
   model = relight_cli.load_model(a.checkpoint)
+  if a.prior and not model.record.get("reference_lookup_inputs"):
+    print(f"error: {a.checkpoint}: --prior guides the reference lookup; this model does not read one", file=sys.stderr)
+    return 2
   default_steps, default_guidance = relight_cli.inference_defaults(model)
   steps_list = a.steps or [default_steps]
   guidance_list = a.guidance or [default_guidance]
   if a.quick:
     a.group_sizes, steps_list, guidance_list = sorted({1, max(a.group_sizes)}), steps_list[:1], guidance_list[:1]
-  heldout = a.heldout or render_heldout(a.out / "heldout")
   t0 = time.perf_counter()
   context = bool(model.record.get("lookup_context_inputs"))  # the lookup's parts are conditioning too
   scenes = load_heldout(heldout, model.image_size, context)
@@ -237,6 +291,23 @@ def main(argv=None) -> int:
     preds, seconds = relight_all(model, scenes, n + 1, steps_list[0], guidance_list[0], a.sampler, sigma,
                                  lookups=lookups.get(n))
     add(f"model, change low-passed {sigma:g} px", n, steps_list[0], guidance_list[0], preds, seconds)
+
+  if a.prior:
+    # The CLI's path (relight.cli --prior): every view looked up on the scene's hull, guided by the
+    # prior, then relit in groups of N + 1 with the reference.
+    from relight import lookup as lookup_lib
+    t0 = time.perf_counter()
+    guided = []
+    for s in scenes:
+      guide = read_prior_images(a.out / "priors", s, model.image_size)
+      guided.append(lookup_lib.scene_lookup(s["root"], s["inputs"], s["masks"], s["ref"], context=context,
+                                            guide_images=guide))
+    add("reference lookup + prior (scene hull)", "-", "-", "-", [x[..., :3] for x in guided], time.perf_counter() - t0)
+    preds, seconds = relight_all(model, scenes, n + 1, steps_list[0], guidance_list[0], a.sampler, lookups=guided)
+    add("model + prior (scene hull)", n, steps_list[0], guidance_list[0], preds, seconds)
+    if not a.scene_hull:  # the same path without the prior, for the comparison
+      preds, seconds = relight_all(model, scenes, n + 1, steps_list[0], guidance_list[0], a.sampler)
+      add("model (scene hull)", n, steps_list[0], guidance_list[0], preds, seconds)
 
   by_method = {r["method"]: r for r in rows}
   ident, transfer_row = by_method["identity (no relighting)"], by_method["colour transfer"]

@@ -136,6 +136,15 @@ def w(tmp_path_factory):
   p["preds_small"] = root / "preds_small"
   for name in ("test_000", "test_001"):
     imageio.write_png(p["preds_small"] / f"{name}.png", np.zeros((8, 8, 3)))
+  p["prior_small"] = root / "prior_small"  # relight.cli --prior: the training frames' names, the wrong size
+  for k in range(4):
+    imageio.write_png(p["prior_small"] / f"train_{k:03d}.png", np.zeros((8, 8, 3)))
+  p["prior_garbage"] = root / "prior_garbage"  # not a PNG under a PNG's name
+  shutil.copytree(p["prior_small"], p["prior_garbage"])
+  (p["prior_garbage"] / "train_000.png").write_bytes(b"not a picture")
+  p["prior_missing"] = root / "prior_missing"  # one training frame's image left out
+  for k in range(3):
+    imageio.write_png(p["prior_missing"] / f"train_{k:03d}.png", np.zeros((16, 16, 3)))
   p["preds_extra"] = root / "preds_extra"
   for name in ("test_000", "test_001", "holiday"):
     imageio.write_png(p["preds_extra"] / f"{name}.png", np.zeros((16, 16, 3)))
@@ -410,6 +419,14 @@ CASES = [
     ("rl-guidance-text", R, [*RELIGHT, "--out", "{missing}", "--guidance", "lots"], "missing", ["--guidance"]),
     ("rl-sampler", R, [*RELIGHT, "--out", "{missing}", "--sampler", "euler"], "missing", ["--sampler"]),
     ("rl-out-user", R, [*RELIGHT, "--out", "{user}"], "user", ["{user}", "--overwrite"]),
+    ("rl-prior-missing", R, [*RELIGHT, "--out", "{missing}", "--prior", "{missing}_prior"], "missing",
+     ["{missing}_prior", "not a folder"]),
+    ("rl-prior-missing-image", R, [*RELIGHT, "--out", "{missing}", "--prior", "{prior_missing}"], "missing",
+     ["{prior_missing}/train_003.png", "missing", "one image per training frame"]),
+    ("rl-prior-size", R, [*RELIGHT, "--out", "{missing}", "--prior", "{prior_small}"], "missing",
+     ["{prior_small}/train_000.png", "8x8", "16x16"]),
+    ("rl-prior-garbage", R, [*RELIGHT, "--out", "{missing}", "--prior", "{prior_garbage}"], "missing",
+     ["{prior_garbage}/train_000.png", "cannot"]),
     ("rl-out-file", R, [*RELIGHT, "--out", "{file}"], "file", ["{file}", "not a folder"]),
     ("rl-out-under-file", R, [*RELIGHT, "--out", "{file}/relit"], "file", ["{file}", "is a file"]),
     ("rl-scene-missing", R, ["relight", "--checkpoint", str(SHIPPED_EXPORT), "--scene", "{missing}", "--out",

@@ -5,12 +5,15 @@
 
 1. datagen renders the built-in shiny scene (16 training views, each under a
    different lighting, 8 test views under the reference lighting).
-2. relight harmonizes the training views with the shipped CPU-scale model
-   (`relight/checkpoints/cpu64`); skipped, and said, if that checkpoint is absent.
-3. nerfcast reconstructs from the harmonized views (NeRF-Casting + shading
-   embedding) and, as a baseline, from the raw views with per-image appearance
-   embeddings (NeRF-W style); it renders the test views.
-4. eval scores every method (and a nearest-training-view floor), prints the table and
+2. nerfcast reconstructs the raw views with per-image appearance embeddings (NeRF-W
+   style), the baseline, and renders the test views and, under the reference's
+   embedding, the training views: the relighting's prior.
+3. relight harmonizes the training views with the shipped CPU-scale model
+   (`relight/checkpoints/cpu64`), its reference lookup guided by the prior's colours
+   (relight.cli --prior); skipped, and said, if that checkpoint is absent.
+4. nerfcast reconstructs from the harmonized views (NeRF-Casting + shading
+   embedding), ours, and renders the test views.
+5. eval scores every method (and a nearest-training-view floor), prints the table and
    writes `report.html` (tables, image grid, PSNR-against-time plots in one file).
    The protocol is `object` unless --protocol says otherwise (docs/eval.md), as in the
    paper's tables (docs/sweeps.md): the object over black with the test masks. The
@@ -23,6 +26,7 @@ that is not a demo folder (no demo.json) is refused unless --overwrite.
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -78,21 +82,10 @@ def _pipeline(args, out: Path) -> int:
   run_step(out, "datagen", render_scene, outputs=[scene_dir / "scene.json"])
 
   relit_dir = out / "relit"
-  methods = {}
-  if (args.checkpoint / "relight_export.json").exists():  # what relight.cli loads
-    run_step(out, "relight", python_module("relight.cli", "relight", "--checkpoint", args.checkpoint,
-                                           "--scene", scene_dir, "--out", relit_dir),
-             outputs=[relit_dir / "scene.json"])
-    train_scenes = {"ours (relit + shading emb.)": (relit_dir, "full")}
-  else:
-    print(f"skip relight: no checkpoint at {args.checkpoint}; reconstructing from the raw views only")
-    train_scenes = {}
-  train_scenes["raw + appearance emb."] = (scene_dir, "appearance_embedding")
-
-  plots = {}
+  methods, plots = {}, {}
   bindings = [f"TrainConfig.max_steps = {args.steps}", f"TrainConfig.batch_size = {args.batch_size}"]
-  for label, (train_scene, variant) in train_scenes.items():
-    key = variant if train_scene == scene_dir else f"{variant}_relit"
+
+  def reconstruct(label, train_scene, variant, key, training_views=False):
     run_dir = out / "nerfcast" / key
     cmd = python_module("nerfcast.train", "--scene", train_scene, "--out", run_dir, "--no_progress",
                         "--gin_configs", REPO / "gin_configs/nerfcast/cpu_small.gin",
@@ -100,10 +93,29 @@ def _pipeline(args, out: Path) -> int:
     cmd += ["--gin_bindings", *bindings]
     run_step(out, f"nerfcast_{key}", cmd)
     # Test views are scored against the original scene's ground truth.
-    run_step(out, f"render_{key}", python_module("nerfcast.render_cli", "--run", run_dir, "--scene", scene_dir,
-                                                 "--out", run_dir / "render"))
+    render = python_module("nerfcast.render_cli", "--run", run_dir, "--scene", scene_dir, "--out", run_dir / "render")
+    run_step(out, f"render_{key}", render + (["--training_views"] if training_views else []),
+             outputs=[run_dir / "render" / "train_preds"] if training_views else [])
     methods[label] = run_dir / "render" / "test_preds"
     plots[f"nerfcast {key}: test PSNR against training seconds and steps"] = run_dir / "psnr_vs_time.png"
+    return run_dir
+
+  # The baseline first: its renders of the training views under the reference's light are the
+  # relighting's prior (the lookup's albedo guide: which material each pixel shows).
+  baseline = reconstruct("raw + appearance emb.", scene_dir, "appearance_embedding", "appearance_embedding",
+                         training_views=True)
+  if (args.checkpoint / "relight_export.json").exists():  # what relight.cli loads
+    relit_now = run_step(out, "relight_prior", python_module(
+        "relight.cli", "relight", "--checkpoint", args.checkpoint, "--scene", scene_dir, "--out", relit_dir,
+        "--prior", baseline / "render" / "train_preds"), outputs=[relit_dir / "scene.json"])
+    if relit_now:  # new relit views (or a demo folder from before the prior): ours is fitted to them afresh
+      for name in ("nerfcast_full_relit", "render_full_relit"):
+        (out / ".steps" / f"{name}.done").unlink(missing_ok=True)
+      shutil.rmtree(out / "nerfcast" / "full_relit", ignore_errors=True)  # the demo's own run
+    reconstruct("ours (relit + shading emb.)", relit_dir, "full", "full_relit")
+    methods = {"ours (relit + shading emb.)": methods.pop("ours (relit + shading emb.)"), **methods}
+  else:
+    print(f"skip relight: no checkpoint at {args.checkpoint}; reconstructing from the raw views only")
 
   def nearest():
     from launch.baselines import nearest_view

@@ -66,6 +66,9 @@ class Job:
   relight_checkpoint: str | None = None  # relight the training views with this model first
   relight_group_size: int | None = None
   relight_steps: int | None = None  # None: the checkpoint's validated sampler steps
+  # A nerfcast variant fitted to the raw views first (this job's settings and seed), whose renders
+  # of the training views under the reference's light guide the relighting (relight.cli --prior).
+  relight_prior: str | None = None
   seed: int = 0
   method: str | None = None             # the table's row label
   bindings: tuple[str, ...] = ()        # extra nerfcast gin bindings of this job
@@ -242,15 +245,9 @@ def _predict(job: Job, settings: Settings, folder: Path) -> Path:
   # one): scenes of one size and variant compile the same steps, so only the first job pays.
   cache = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str((settings.out / ".jax_cache").absolute())
   env = {"JAX_COMPILATION_CACHE_DIR": cache}
-  train_scene = _relit_scene(job, folder) if job.relight_checkpoint else job.scene
+  train_scene = _relit_scene(job, settings, folder, env) if job.relight_checkpoint else job.scene
   run_dir = folder / "run"
-  train = python_module("nerfcast.train", "--scene", train_scene, "--out", run_dir, "--no_progress",
-                        "--gin_configs", *settings.base_configs, VARIANT_DIR / f"{job.variant}.gin",
-                        "--gin_bindings", *settings.bindings, *job.bindings,
-                        f"TrainConfig.seed = {job.seed}", f"DataConfig.seed = {job.seed}")
-  if job.image_set:
-    train += ["--image_set", job.image_set]
-  run_step(folder, "train", train, env=env)
+  run_step(folder, "train", _train_command(job, settings, train_scene, run_dir, job.variant, job.image_set), env=env)
   frames = settings.turntable_frames if settings.turntable == job.label else 0
   render_dir = folder / "render"
   run_step(folder, "render", python_module("nerfcast.render_cli", "--run", run_dir, "--scene", job.scene,
@@ -258,10 +255,26 @@ def _predict(job: Job, settings: Settings, folder: Path) -> Path:
   return render_dir / "test_preds"
 
 
-def _relit_scene(job: Job, folder: Path) -> Path:
+def _train_command(job: Job, settings: Settings, scene: Path, run_dir: Path, variant: str,
+                   image_set: str | None) -> list[str]:
+  cmd = python_module("nerfcast.train", "--scene", scene, "--out", run_dir, "--no_progress",
+                      "--gin_configs", *settings.base_configs, VARIANT_DIR / f"{variant}.gin",
+                      "--gin_bindings", *settings.bindings, *job.bindings,
+                      f"TrainConfig.seed = {job.seed}", f"DataConfig.seed = {job.seed}")
+  return cmd + (["--image_set", image_set] if image_set else [])
+
+
+def _relit_scene(job: Job, settings: Settings, folder: Path, env: dict) -> Path:
   relit = folder / "relit"
   cmd = python_module("relight.cli", "relight", "--checkpoint", job.relight_checkpoint, "--scene", job.scene,
                       "--out", relit, "--seed", job.seed, "--no-progress")
+  if job.relight_prior:
+    prior = folder / "prior"
+    run_step(folder, "prior", _train_command(job, settings, job.scene, prior, job.relight_prior, None), env=env)
+    run_step(folder, "render_prior", python_module(
+        "nerfcast.render_cli", "--run", prior, "--scene", job.scene, "--out", prior / "render", "--turntable_frames", 0,
+        "--training_views"), env=env, outputs=[prior / "render" / "train_preds"])
+    cmd += ["--prior", prior / "render" / "train_preds"]
   if job.relight_steps:
     cmd += ["--steps", job.relight_steps]
   if job.relight_group_size:

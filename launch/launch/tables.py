@@ -2,13 +2,15 @@
 
   python -m launch.tables --table 1|3|5 --scenes scenes/* --seeds 0 1 --out tables/t1 \\
       [--checkpoint relight/checkpoints/cpu64] [--relight_steps STEPS] [--group_sizes 1 2 4 8] \\
+      [--no_relight_prior] \\
       [--gin_configs gin_configs/nerfcast/cpu_small.gin] [--gin_bindings ...] \\
       [--protocol full|illuminerf|robust|object] [--backend ray|local] [--address ...] [--num_cpus N]
 
 Rows (every nerfcast row is scored against the scene's own test views, seeds 0 1 ...):
 * Table 1: NeRF-Casting + appearance embeddings on the raw inputs; NeRF-Casting without
-  embeddings on the raw inputs; ours (training views relit by `--checkpoint`, then
-  NeRF-Casting + shading embeddings); oracle (the ground-truth relit views `relit_gt`
+  embeddings on the raw inputs; ours (training views relit by `--checkpoint`, its lookup
+  guided by a reconstruction of the raw views with appearance embeddings, fitted in the job
+  first, unless --no_relight_prior; then NeRF-Casting + shading embeddings); oracle (the ground-truth relit views `relit_gt`
   + shading embeddings); the nearest-training-view floor (no training; one run).
 * Table 3: ours with the relighting model run on groups of N = 1, 2, 4, 8 views (N views
   relit jointly, each group also holding the reference: relight.cli --group-size N+1).
@@ -74,8 +76,14 @@ CLAIMS = {
 }
 
 
+# What ours' relighting is guided by: the raw views' reconstruction with appearance embeddings
+# (the Table 1 baseline's variant, fitted again in each ours job), rendered at the training views
+# under the reference's light (relight.cli --prior; launch.demo does the same).
+RELIGHT_PRIOR = "appearance_embedding"
+
+
 def plan_table(table: int, scenes: list[Path], seeds, checkpoint: Path, relight_steps: int,
-               group_sizes=(1, 2, 4, 8)) -> list[sweep.Job]:
+               group_sizes=(1, 2, 4, 8), relight_prior: str | None = RELIGHT_PRIOR) -> list[sweep.Job]:
   """Every (scene, row, seed) job; the floor once per scene (it has no randomness)."""
   jobs = []
   for scene in sorted(scenes, key=lambda p: p.name):
@@ -85,7 +93,7 @@ def plan_table(table: int, scenes: list[Path], seeds, checkpoint: Path, relight_
             scene, row.variant, image_set=row.image_set, seed=seed, method=row.method, order=order, slug=row.slug,
             relight_checkpoint=str(checkpoint) if row.relit else None,
             relight_group_size=None if row.relight_group is None else row.relight_group + 1,
-            relight_steps=relight_steps))
+            relight_steps=relight_steps, relight_prior=relight_prior if row.relit else None))
   return jobs
 
 
@@ -138,6 +146,9 @@ def main(argv=None) -> int:
   p.add_argument("--relight_steps", type=int, default=None,
                  help="relight sampler steps (default: the checkpoint's validated setting)")
   p.add_argument("--group_sizes", nargs="+", type=int, default=[1, 2, 4, 8], help="Table 3's N")
+  p.add_argument("--no_relight_prior", action="store_true",
+                 help="relight ours' views without the prior (a raw + appearance reconstruction guiding "
+                      "the lookup; relight.cli --prior)")
   p.add_argument("--gin_configs", nargs="*", default=list(sweep.DEFAULT_BASE_CONFIGS))
   p.add_argument("--gin_bindings", nargs="*", default=[])
   p.add_argument("--protocol", choices=sorted(sweep.PROTOCOL_GIN), default="full")
@@ -154,7 +165,8 @@ def main(argv=None) -> int:
     sweep.check_turntable_frames(args.turntable_frames)
     sweep.check_gin_files(args.gin_configs)
     jobs = plan_table(args.table, sweep.check_scenes(args.scenes), args.seeds, args.checkpoint,
-                      args.relight_steps, tuple(args.group_sizes))
+                      args.relight_steps, tuple(args.group_sizes),
+                      relight_prior=None if args.no_relight_prior else RELIGHT_PRIOR)
     check_inputs(jobs, args.checkpoint)
   except (InputError, ValueError) as e:
     print(f"error: {e}", file=sys.stderr)

@@ -244,6 +244,11 @@ class SceneData:
                        self.center, self.radius, self.config, self.bounded)
     return SplitRays(split.names, self.narrow_to_hull(rays), split.images, split.masks)
 
+  def reference_lit_rays(self) -> SplitRays:
+    """The training views' rays with the reference's image id: rendered with the reference's
+    per-image code, a view shows the object as under the reference's light (relight's prior)."""
+    return self._split_rays(self.train_split, np.full(len(self.train_split.names), self.reference_index))
+
   def narrow_to_hull(self, rays: dict) -> dict:
     """Rays [..., ] with near/far narrowed to the visual hull (unchanged without one)."""
     if self.hull is None:

@@ -9,7 +9,10 @@
     sets larger than the group size (default: the model's last training N) are
     relit in groups that all include the reference. Scenes already lit alike
     (one illumination id, or the measured consistency test) are copied
-    unchanged, and the CLI says so.
+    unchanged, and the CLI says so. --prior DIR: a quick reconstruction's renders of the
+    training views under the reference's light (DIR/<frame name>.png, nerfcast.render_cli
+    --training_views' train_preds/), the lookup's albedo guide at every pixel
+    (relight.lookup.PRIOR_CHROMA_SIGMA); launch.demo passes its raw + appearance run's.
   python -m relight.cli export --run RUN --out CKPT
     Writes an inference checkpoint (EMA weights of both models + record) from a
     training run: what the README demo ships (a few MB).
@@ -257,13 +260,37 @@ def relight_views(model: LoadedModel, inputs, camera_to_world, intrinsics, refer
   return relit
 
 
+def read_prior(prior_dir, names, width: int, height: int) -> np.ndarray:
+  """The prior's images of the training frames `names` (prior_dir/<name>.png, sRGB, each
+  width x height like the scene's) -> [V, height, width, 3] in [0, 1]. A missing, unreadable,
+  wrongly sized or non-finite image is an InputError naming it."""
+  prior_dir = Path(prior_dir)
+  if not prior_dir.is_dir():
+    raise InputError(prior_dir, "--prior is not a folder (nerfcast.render_cli --training_views writes train_preds/)")
+  images = []
+  for name in names:
+    path = prior_dir / f"{name}.png"
+    if not path.is_file():
+      raise InputError(path, f"missing: --prior needs one image per training frame ({len(names)})")
+    image = imageio.read_image(path)
+    if image.shape[:2] != (height, width) or image.shape[2] < 3:
+      raise InputError(path, f"{image.shape[1]}x{image.shape[0]}x{image.shape[2]}: the scene's training "
+                             f"images are {width}x{height} RGB")
+    if not np.isfinite(image).all():
+      raise InputError(path, "non-finite pixels")
+    images.append(np.clip(image[..., :3], 0.0, 1.0))
+  return np.stack(images)
+
+
 def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=None, steps=None,
                   guidance=None, sampler="ddim", seed=0, progress=True, log=print,
-                  overwrite=False, change_blur_px=None) -> dict:
+                  overwrite=False, change_blur_px=None, prior=None) -> dict:
   """Relights scene_dir into out_dir (see module doc). Returns a summary dict.
 
   steps, guidance, change_blur_px: None takes the checkpoint's validated settings
-  (inference_defaults, change_blur_default).
+  (inference_defaults, change_blur_default). prior: a folder of the training views rendered
+  under the reference's light (read_prior), the lookup's albedo guide; needs a model conditioned
+  on the lookup.
   """
   scene = load_scene(scene_dir)
   train_frames = scene.frames_in("train")
@@ -271,6 +298,9 @@ def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=
   if not 0 <= ref < len(train_frames):
     raise InputError(scene.root, f"--reference {ref} out of range (scene has {len(train_frames)} training frames)")
   split = load_split(scene, "train", color_space="linear")
+  # Before anything is decided or loaded: a bad prior is said first.
+  prior_images = None if prior is None else read_prior(prior, [f.name for f in train_frames], split.width,
+                                                       split.height)
   reason = skip_reason(scene, split)
   if reason:
     log(f"relight: skipped: inputs already lit alike: {reason}; copying {scene.root} to {out_dir}")
@@ -293,11 +323,17 @@ def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=
   inputs = np.clip(data_lib.box_downsample(srgb.images, size), 0, 1) * 2 - 1
   intrinsics = data_lib.scale_intrinsics(srgb.intrinsics, size / srgb.width)
   masks = None if srgb.masks is None else data_lib.box_downsample(srgb.masks[..., None], size)[..., 0]
+  guide_images = None
+  if prior is not None:
+    if not model.record.get("reference_lookup_inputs"):
+      raise InputError(checkpoint, "--prior guides the reference lookup; this model does not read one")
+    guide_images = np.clip(data_lib.box_downsample(prior_images, size), 0.0, 1.0)
   lookup = None
   if model.record.get("reference_lookup_inputs"):
     from relight import lookup as lookup_lib
     lookup = lookup_lib.scene_lookup(scene.root, inputs, np.ones(inputs.shape[:3], np.float32) if masks is None
-                                     else masks, ref, context=bool(model.record.get("lookup_context_inputs")))
+                                     else masks, ref, context=bool(model.record.get("lookup_context_inputs")),
+                                     guide_images=guide_images)
   relit = relight_views(model, inputs, srgb.camera_to_world, intrinsics, ref, group_size, steps=steps,
                         guidance=guidance, sampler=sampler, seed=seed, progress=progress, masks=masks,
                         change_blur_px=change_blur_px, lookup=lookup)
@@ -318,7 +354,7 @@ def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=
     out_scene.provenance = dict(out_scene.provenance, relight={
         "checkpoint": str(checkpoint), "reference": ref, "groups": groups, "steps": steps,
         "guidance": guidance, "change_blur_px": change_blur_px, "sampler": sampler,
-        "model_image_size": size})
+        "model_image_size": size, "prior": None if prior is None else str(prior)})
     save_scene(out_scene, tmp)
   log(f"relight: relit {len(train_frames) - 1} views in {len(groups)} groups of <= {group_size} "
       f"(reference {ref}) -> {out_dir}")
@@ -361,6 +397,9 @@ def main(argv=None) -> int:
                  help="sigma (pixels at the model's size) of the low-pass of each relit view's change "
                       "inside its mask; 0: none (default: the checkpoint's)")
   p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--prior", default=None,
+                 help="folder of the training views rendered under the reference's light by a quick "
+                      "reconstruction (<frame name>.png): the lookup's albedo guide")
   p.add_argument("--no-progress", action="store_true")
   e = sub.add_parser("export", help="inference checkpoint from a training run")
   e.add_argument("--run", required=True)
@@ -402,7 +441,7 @@ def _run(args) -> None:
     relight_scene(args.checkpoint, args.scene, args.out, reference=args.reference,
                   group_size=args.group_size, steps=args.steps, guidance=args.guidance,
                   sampler=args.sampler, seed=args.seed, progress=not args.no_progress,
-                  overwrite=args.overwrite, change_blur_px=args.change_blur_px)
+                  overwrite=args.overwrite, change_blur_px=args.change_blur_px, prior=args.prior)
   elif args.command == "export":
     print(f"exported {export(args.run, args.out, steps=args.steps, guidance=args.guidance, change_blur_px=args.change_blur_px, overwrite=args.overwrite)}")
   else:

@@ -20,6 +20,10 @@ reference sees a pixel's hull point (projected into it, not hidden behind its ow
 normal kernel also weighs the reference's pixels by their chromaticity's closeness to the
 reference's at that point (the albedo guide, CHROMA_SIGMA). Demo scene, 15 views: 20.12 -> 20.82
 dB, LPIPS 0.079 -> 0.068; held-out set 19.90 -> 19.91 (its objects are of one albedo each).
+A prior does better (`guide_images`: each view rendered under the reference's light by a quick
+reconstruction of the raw views with per-image appearance codes, relight.cli --prior): its
+chromaticity guides both kernels at every pixel, the points the reference does not see included.
+Demo scene: 20.82 -> 21.94 dB, LPIPS 0.068 -> 0.048 (PRIOR_CHROMA_SIGMA).
 
 Where the reference sees no similar direction (kernel weight small against `prior_weight`),
 the view keeps its colour-transferred colours; pixels the hull misses keep them too. The
@@ -55,6 +59,13 @@ DETAIL_GAIN = 0.5
 # similar normal, the unguided one). Measurements: docs/relight_train.md, "Reference lookup".
 CHROMA_SIGMA = 0.05
 GUIDE_PRIOR = 1.0
+# A prior's albedo guide (guide_images: each view rendered under the reference's light by a quick
+# reconstruction of the raw views with per-image appearance codes, launch.demo's baseline): its
+# chromaticity at every pixel guides both kernels, where the reference-projected guide covers only
+# what the reference sees and only the normal kernel. Demo scene, 15 views: 20.82 -> 21.94 dB, LPIPS
+# 0.068 -> 0.048; its reconstruction 21.78 / 0.761 / 0.080 -> 23.24 / 0.798 / 0.047
+# (docs/relight_train.md, "The prior's albedo guide").
+PRIOR_CHROMA_SIGMA = 0.05
 VISIBLE_TOLERANCE_VOXELS = 1.5  # a point this far behind the reference's own hull depth is still seen
 MAX_KEYS = 4096  # reference pixels read at most (a 512 px reference is subsampled evenly)
 QUERY_CHUNK = 8192
@@ -164,7 +175,7 @@ def lookup_channels(context: bool) -> int:
 def reference_lookup(colors, masks, normals, directions, hit, reference: int, kappa: float = KAPPA,
                      prior_weight: float = PRIOR_WEIGHT, detail_sigma: float = DETAIL_SIGMA_PX,
                      detail_gain: float = DETAIL_GAIN, context: bool = False, reference_pixels=None,
-                     chroma_sigma: float = CHROMA_SIGMA):
+                     chroma_sigma: float = CHROMA_SIGMA, guide_images=None):
   """Every view's foreground read from the reference's (see module doc).
 
   colors [V, S, S, 3] in [0, 1] (the colour-transferred views: what a pixel keeps where the
@@ -174,6 +185,9 @@ def reference_lookup(colors, masks, normals, directions, hit, reference: int, ka
   DETAIL_SIGMA_PX); gain 0 leaves it out. context: [V, S, S, 12], the CONTEXT_PARTS.
   reference_pixels [V, S, S, 2] (view_geometry with `reference`): the albedo guide of the normal
   kernel (CHROMA_SIGMA; None or chroma_sigma 0: none).
+  guide_images [V, S, S, 3] in [0, 1]: the prior's albedo guide (PRIOR_CHROMA_SIGMA): every view
+  as a reconstruction renders it under the reference's light; its chromaticity guides both
+  kernels at every pixel, in place of reference_pixels' guide.
   """
   colors = np.asarray(colors, np.float64)
   masks = np.clip(np.asarray(masks, np.float64), 0.0, 1.0)
@@ -194,6 +208,18 @@ def reference_lookup(colors, masks, normals, directions, hit, reference: int, ka
     ref_chroma = chromaticity(np.asarray(masked_blur(colors[reference:reference + 1], masks[reference:reference + 1],
                                                      1.0), np.float64)[0])
     key_chroma = ref_chroma.reshape(-1, 3)[keys]
+  prior_chroma = None
+  if guide_images is not None:
+    from relight.conditioning import masked_blur
+    guide_images = np.asarray(guide_images, np.float64)
+    if guide_images.shape != colors.shape:
+      raise ValueError(f"guide_images {guide_images.shape}: one image per view, {colors.shape}")
+    if not np.isfinite(guide_images).all():
+      raise ValueError("guide_images are not finite")
+    prior_chroma = chromaticity(np.asarray(masked_blur(np.clip(guide_images, 0.0, 1.0), masks, 1.0), np.float64))
+    ref_chroma = chromaticity(np.asarray(masked_blur(colors[reference:reference + 1], masks[reference:reference + 1],
+                                                     1.0), np.float64)[0])
+    key_chroma = ref_chroma.reshape(-1, 3)[keys]
   others = np.arange(len(colors)) != reference
   detail = np.zeros_like(colors)
   if detail_gain > 0 and others.any():
@@ -207,7 +233,13 @@ def reference_lookup(colors, masks, normals, directions, hit, reference: int, ka
     if not where.any():
       continue
     by_n, _ = _kernel_mean(normals[v][where], ref_n, ref_c, kappa)
-    if reference_pixels is not None and chroma_sigma > 0:
+    by_r, w_r = _kernel_mean(refl[v][where], ref_r, ref_c, kappa)
+    if prior_chroma is not None:
+      guide = (prior_chroma[v][where], key_chroma, PRIOR_CHROMA_SIGMA)
+      for by, queries, ref_q in ((by_n, normals[v][where], ref_n), (by_r, refl[v][where], ref_r)):
+        guided, w_g = _kernel_mean(queries, ref_q, ref_c, kappa, guide)
+        by[:] = (w_g * guided + GUIDE_PRIOR * by) / (w_g + GUIDE_PRIOR)
+    elif reference_pixels is not None and chroma_sigma > 0:
       xy = reference_pixels[v][where]
       seen = np.flatnonzero(np.all(np.isfinite(xy), -1))
       col, row = xy[seen].astype(np.int64).T
@@ -217,7 +249,6 @@ def reference_lookup(colors, masks, normals, directions, hit, reference: int, ka
         guided, w_g = _kernel_mean(normals[v][where][seen], ref_n, ref_c, kappa,
                                    (ref_chroma[row, col], key_chroma, chroma_sigma))
         by_n[seen] = (w_g * guided + GUIDE_PRIOR * by_n[seen]) / (w_g + GUIDE_PRIOR)
-    by_r, w_r = _kernel_mean(refl[v][where], ref_r, ref_c, kappa)
     # Trust follows the reflected lookup's weight (min(w_n, w_r) trusted the normal lookup less and
     # kept more colour transfer: 19.47 dB against 19.83 on the held-out set).
     trust = masks[v][where][:, None] * w_r / (w_r + prior_weight)
@@ -241,19 +272,23 @@ def claim_cache(cache_dir) -> Path:
                           overwrite_does="write lookup files into it")
 
 
-def _cache_file(cache_dir, scene_root: Path, image_size: int, views=None, context=False) -> Path:
-  """One file per (scene, size, views, lookup settings); the scene file's size and mtime are in
-  the key, so a re-rendered scene is looked up again."""
+def _cache_file(cache_dir, scene_root: Path, image_size: int, views=None, context=False, guide_images=None) -> Path:
+  """One file per (scene, size, views, lookup settings, prior guide); the scene file's size and
+  mtime are in the key, so a re-rendered scene is looked up again."""
   import hashlib
   stat = (scene_root / "scene.json").stat()
   key = json.dumps([str(scene_root.resolve()), image_size, KAPPA, PRIOR_WEIGHT, MAX_KEYS, DETAIL_SIGMA_PX,
                     DETAIL_GAIN, CHROMA_SIGMA, GUIDE_PRIOR, VISIBLE_TOLERANCE_VOXELS, CACHE_VERSION,
                     stat.st_size, stat.st_mtime_ns] + ([] if views is None else [[int(v) for v in views]])
-                   + (["context"] if context else []))
+                   + (["context"] if context else [])
+                   + ([] if guide_images is None else
+                      [PRIOR_CHROMA_SIGMA,
+                       hashlib.sha1(np.ascontiguousarray(guide_images, np.float32).tobytes()).hexdigest()]))
   return Path(cache_dir) / f"{scene_root.name}-{hashlib.sha1(key.encode()).hexdigest()[:16]}.npy"
 
 
-def scene_lookup(scene_root, inputs, masks, reference: int, *, cache_dir=None, views=None, context=False):
+def scene_lookup(scene_root, inputs, masks, reference: int, *, cache_dir=None, views=None, context=False,
+                 guide_images=None):
   """The conditioning images of a scene's training views: each view colour-transferred to the
   reference (relight.data.color_transferred), then read from the reference through the hull
   (reference_lookup). inputs [V, S, S, 3] in [-1, 1] at the model's size S, masks [V, S, S].
@@ -265,6 +300,7 @@ def scene_lookup(scene_root, inputs, masks, reference: int, *, cache_dir=None, v
   `reference` indexes the scene's views. None: every view, on the hull of all.
   cache_dir: where results are kept between calls (a training run's folder: each scene is
   looked up once, not once an epoch); None computes every time.
+  guide_images [V, S, S, 3] in [0, 1]: the prior's albedo guide (reference_lookup), those views'.
   """
   from relight import data as data_lib
   scene_root = Path(scene_root)
@@ -274,7 +310,7 @@ def scene_lookup(scene_root, inputs, masks, reference: int, *, cache_dir=None, v
     if len(views) != len(inputs) or reference not in views:
       raise ValueError(f"views {views}: one index per input view ({len(inputs)}), the reference {reference} among them")
   local_reference = reference if views is None else views.index(reference)
-  path = _cache_file(cache_dir, scene_root, size, views, context) if cache_dir is not None else None
+  path = _cache_file(cache_dir, scene_root, size, views, context, guide_images) if cache_dir is not None else None
   if path is not None and path.exists():
     try:
       cached = np.load(path)
@@ -289,7 +325,7 @@ def scene_lookup(scene_root, inputs, masks, reference: int, *, cache_dir=None, v
   else:
     normals, directions, hit, reference_pixels = geometry
     looked_up = reference_lookup(colors, masks, normals, directions, hit, local_reference, context=context,
-                                 reference_pixels=reference_pixels)
+                                 reference_pixels=reference_pixels, guide_images=guide_images)
   out = (looked_up * 2.0 - 1.0).astype(np.float32)
   if path is not None:
     claim_cache(path.parent)

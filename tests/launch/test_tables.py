@@ -101,7 +101,11 @@ def test_tiny_table_1_end_to_end(tmp_path):
   assert "ours beats the floor" in (out / "tables" / "claims.md").read_text()
   # The relit inputs came from the relighting model; the oracle and ours kept their embeddings.
   ours_dir = out / "shiny" / "ours-s0"
-  assert json.loads((ours_dir / "relit" / "scene.json").read_text())["provenance"]["relight"]
+  relight = json.loads((ours_dir / "relit" / "scene.json").read_text())["provenance"]["relight"]
+  # ... guided by the job's own reconstruction of the raw views (appearance emb.), rendered at them.
+  assert relight["prior"] == str(ours_dir / "prior" / "render" / "train_preds")
+  assert sorted(p.stem for p in Path(relight["prior"]).glob("*.png")) == [f"train_{k:03d}" for k in range(4)]
+  assert "appearance_embedding" in json.loads((ours_dir / "prior" / "run_info.json").read_text())["model_config"]["appearance"]
   for slug in ("ours-s0", "oracle-s0"):
     info = json.loads((out / "shiny" / slug / "run" / "run_info.json").read_text())
     assert "shading_embedding" in info["model_config"]["appearance"]

@@ -64,6 +64,44 @@ def test_render_cli_writes_views_maps_and_video(trained, tmp_path, monkeypatch):
   assert frames[0].shape[:2] == (32, 32) and np.std(frames[0][:24, :24]) > 0
 
 
+def test_training_views_render_as_under_the_references_light(trained, tmp_path):
+  """--training_views: train_preds/ holds every training view rendered with the reference's
+  per-image code. A twin of the scene whose test frames sit at the training cameras (test frames
+  are rendered with the reference's code) gives the same images."""
+  import dataclasses
+  import shutil
+  from eval.scene import save_scene
+  scene_dir, run = trained
+  twin = tmp_path / "twin"
+  shutil.copytree(scene_dir, twin)
+  scene = load_scene(twin)
+  train = scene.frames_in("train")
+  scene.frames = train + [dataclasses.replace(f, name=f"at_{f.name}", split="test", is_reference=False)
+                          for f in train]
+  save_scene(scene, twin)
+  out = tmp_path / "out"
+  assert render_cli.main(["--run", str(run), "--scene", str(twin), "--out", str(out), "--turntable_frames", "0",
+                          "--num_devices", "2", "--training_views"]) == 0
+  names = [f.name for f in train]
+  assert sorted(p.stem for p in (out / "train_preds").glob("*.png")) == sorted(names)
+  assert json.loads((out / "render_info.json").read_text())["training_frames"] == names
+  for name in names:
+    np.testing.assert_allclose(imageio.read_image(out / "train_preds" / f"{name}.png"),
+                               imageio.read_image(out / "test_preds" / f"at_{name}.png"), atol=1.5 / 255)
+  # A scene of training frames only (a held-out relighting scene) renders them alone.
+  scene.frames = train
+  save_scene(scene, twin)
+  alone = tmp_path / "alone"
+  assert render_cli.main(["--run", str(run), "--scene", str(twin), "--out", str(alone), "--turntable_frames", "0",
+                          "--num_devices", "2", "--training_views"]) == 0
+  assert not (alone / "test_preds").exists()
+  for name in names:
+    np.testing.assert_array_equal(imageio.read_image(alone / "train_preds" / f"{name}.png"),
+                                  imageio.read_image(out / "train_preds" / f"{name}.png"))
+  assert render_cli.main(["--run", str(run), "--scene", str(twin), "--out", str(tmp_path / "none"),
+                          "--num_devices", "2"]) == 2  # nothing to render: a clear error
+
+
 def test_chunk_size_does_not_change_the_rendering(trained):
   scene_dir, run = trained
   trainer = train_lib.Trainer.from_run(run, scene_dir, num_devices=2)

@@ -52,6 +52,21 @@ def test_relights_a_scene_of_any_n_in_groups(checkpoint, tmp_path, reference, ca
   assert [f.name for f in dst.frames_in("test")] == [f.name for f in src.frames_in("test")]
 
 
+def test_a_prior_needs_a_model_that_reads_the_lookup(checkpoint, tmp_path):
+  """--prior guides the reference lookup: a model conditioned on something else refuses it, and
+  nothing is written."""
+  from eval import imageio
+  from eval.errors import InputError
+  scene_dir = tmp_path / "in"
+  write_toy_scene(scene_dir, num_train=3, num_test=1, size=32, seed=5)
+  for frame in load_scene(scene_dir).frames_in("train"):
+    imageio.write_png(tmp_path / "prior" / f"{frame.name}.png", np.zeros((32, 32, 3)))
+  assert not cli.load_model(checkpoint).record.get("reference_lookup_inputs")
+  with pytest.raises(InputError, match="does not read one"):
+    cli.relight_scene(checkpoint, scene_dir, tmp_path / "out", progress=False, prior=tmp_path / "prior")
+  assert not (tmp_path / "out").exists()
+
+
 def test_skips_a_scene_lit_alike(checkpoint, tmp_path, capsys):
   scene_dir = tmp_path / "alike"
   write_toy_scene(scene_dir, num_train=5, num_test=1, size=16, num_lights=1)

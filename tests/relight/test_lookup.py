@@ -367,6 +367,26 @@ def test_a_model_trained_on_the_lookup_records_it_and_the_cli_conditions_on_it(t
   assert all(np.isfinite(x).all() for x in relit2.values())
   cli.relight_scene(export2, scene, tmp_path / "relit2", group_size=3, progress=False)
 
+  # --prior (a reconstruction's renders of the training views, named after the frames): the
+  # lookup is guided by them, and the relit views are what relight_views makes of that lookup.
+  from eval import imageio
+  src = load_scene(scene)
+  names = [f.name for f in src.frames_in("train")]
+  prior = load_split(src, "train", color_space="srgb").images[..., :3][::-1]  # each view's colours, in another view
+  for name, image in zip(names, prior):
+    imageio.write_png(tmp_path / "prior" / f"{name}.png", image)
+  cli.relight_scene(export2, scene, tmp_path / "relit3", group_size=3, progress=False, prior=tmp_path / "prior")
+  guide = data_lib.box_downsample(np.round(prior * 255) / 255, model2.image_size)
+  guided = lookup.scene_lookup(scene, arrays.inputs, arrays.masks, 0, context=True, guide_images=guide)
+  assert np.abs(guided - parts).max() > 0.02
+  relit3 = cli.relight_views(model2, arrays.inputs, arrays.camera_to_world, arrays.intrinsics, 0, 3, steps=1,
+                             guidance=1.0, sampler="ddim", masks=arrays.masks, lookup=guided)
+  out3 = load_scene(tmp_path / "relit3")
+  written = load_split(out3, "train", color_space="srgb").images
+  for v, image in relit3.items():
+    np.testing.assert_allclose(written[v], np.clip((image + 1) / 2, 0, 1), atol=1.5 / 255)
+  assert out3.provenance["relight"]["prior"] == str(tmp_path / "prior")
+
 
 def test_a_cache_folder_of_someone_elses_files_is_refused(tmp_path, capsys):
   """scene_lookup, `python -m relight.lookup` and the trainer never write lookup files into a folder
@@ -444,3 +464,42 @@ def test_the_albedo_guide_projects_hull_points_into_the_reference_and_keeps_albe
       gains.append(_psnr(guided[v], targets[v], where) - _psnr(plain[v], targets[v], where))
   # dB gained on the seen pixels (2026-12-24: median 2.4 over 6 views, the least 0.9)
   assert len(gains) >= 4 and np.median(gains) > 1.0 and min(gains) > 0, np.round(gains, 2)
+
+
+def test_a_priors_albedo_guide_keeps_albedo_edges_where_the_reference_does_not_see(tmp_path):
+  """guide_images (a reconstruction's renders under the reference's light): their chromaticity
+  guides both kernels at every pixel. On the striped matte sphere, a prior that has the stripes
+  right and the shading wrong (the albedo at half brightness) beats the unguided lookup on every
+  view, the points the reference does not see included, and beats the reference-projected guide
+  there. A black prior (no chromaticity) or one of a single colour guides nothing into NaN."""
+  views = _sphere_views(16, seed=2)
+  shade = lambda k, n: _stripes(n) * (0.3 + 0.7 * _env(k, n))
+  images = [np.where(h[..., None], shade(k, n), 0.0) for k, (_, _, _, h, n, _) in enumerate(views)]
+  targets = np.stack([np.where(h[..., None], shade(0, n), 0.0) for (_, _, _, h, n, _) in views])
+  prior = np.stack([np.where(h[..., None], 0.5 * _stripes(n), 0.0) for (_, _, _, h, n, _) in views])
+  _write_scene(tmp_path / "s", views, images)
+  normals, directions, hit, pixels = lookup.view_geometry(tmp_path / "s", SIZE, reference=0)
+  masks = np.stack([c for (_, _, c, _, _, _) in views]).astype(np.float64)
+  colors = baselines.color_transfer(np.stack(images), masks, 0)
+  plain = lookup.reference_lookup(colors, masks, normals, directions, hit, 0)
+  projected = lookup.reference_lookup(colors, masks, normals, directions, hit, 0, reference_pixels=pixels)
+  guided = lookup.reference_lookup(colors, masks, normals, directions, hit, 0, reference_pixels=pixels,
+                                   guide_images=prior)
+  assert np.isfinite(guided).all()
+  np.testing.assert_array_equal(guided[0], colors[0])  # the reference comes back as it is
+  unseen = ~np.isfinite(pixels).all(-1)
+  gains, unseen_gains = [], []
+  for v in range(1, len(views)):
+    where = _interior(masks[v] > 0.999) & hit[v]
+    gains.append(_psnr(guided[v], targets[v], where) - _psnr(plain[v], targets[v], where))
+    if (where & unseen[v]).sum() >= 10:
+      unseen_gains.append(_psnr(guided[v], targets[v], where & unseen[v])
+                          - _psnr(projected[v], targets[v], where & unseen[v]))
+  # dB gained on every view's interior, and over the projected guide where the reference does
+  # not see (2026-12-24: medians 1.6 and 1.6 over 15 and 14 views; the least 0.3 and 0.3)
+  assert np.median(gains) > 1.2 and min(gains) > 0.1, np.round(gains, 2)
+  assert len(unseen_gains) >= 8 and np.median(unseen_gains) > 1.2 and min(unseen_gains) > 0.1, np.round(unseen_gains, 2)
+  for flat in (np.zeros_like(prior), np.broadcast_to([0.4, 0.4, 0.4], prior.shape)):
+    assert np.isfinite(lookup.reference_lookup(colors, masks, normals, directions, hit, 0, guide_images=flat)).all()
+  with pytest.raises(ValueError, match="one image per view"):
+    lookup.reference_lookup(colors, masks, normals, directions, hit, 0, guide_images=prior[:3])
