@@ -136,24 +136,34 @@ def group_lookups(scenes, group_size: int, context: bool = False) -> list[np.nda
 PRIOR_STEPS, PRIOR_BATCH = 600, 1024  # launch.demo's reconstruction budget
 
 
-def fit_priors(folder: Path, scene_paths) -> None:
+def fit_priors(folder: Path, scene_paths) -> float | None:
   """Each held-out scene's prior, fitted once into folder/<scene>/ (resumable steps): its raw views
   reconstructed with appearance embeddings (launch.demo's baseline run), rendered at its training
   views under the reference's embedding (nerfcast.render_cli --training_views). Run before this
-  process starts JAX: the steps are subprocesses."""
+  process starts JAX: the steps are subprocesses. Returns the seconds the fits took (recorded in
+  folder/<scene>/seconds.json when made, so a rerun reports them too; None where a fit has no
+  record)."""
+  from eval.atomic import atomic_write_text
   from launch.steps import python_module, run_step
+  total = 0.0
   for path in scene_paths:
     job = folder / path.name
     run = job / "run"
     job.mkdir(parents=True, exist_ok=True)
-    run_step(job, "prior", python_module(
+    t0 = time.perf_counter()
+    ran = run_step(job, "prior", python_module(
         "nerfcast.train", "--scene", path, "--out", run, "--no_progress", "--gin_configs",
         ROOT / "gin_configs/nerfcast/cpu_small.gin", ROOT / "gin_configs/nerfcast/appearance_embedding.gin",
         "--gin_bindings", f"TrainConfig.max_steps = {PRIOR_STEPS}", f"TrainConfig.batch_size = {PRIOR_BATCH}",
         "TrainConfig.eval_at_end = False"))
-    run_step(job, "render_prior", python_module("nerfcast.render_cli", "--run", run, "--scene", path,
-                                                "--out", run / "render", "--turntable_frames", 0, "--training_views"),
-             outputs=[run / "render" / "train_preds"])
+    ran |= run_step(job, "render_prior", python_module(
+        "nerfcast.render_cli", "--run", run, "--scene", path, "--out", run / "render", "--turntable_frames", 0,
+        "--training_views"), outputs=[run / "render" / "train_preds"])
+    record = job / "seconds.json"
+    if ran:
+      atomic_write_text(record, json.dumps({"seconds": time.perf_counter() - t0}))
+    total = total + float(json.loads(record.read_text())["seconds"]) if record.exists() and total is not None else None
+  return total
 
 
 def read_prior_images(folder: Path, scene: dict, image_size: int) -> np.ndarray:
@@ -221,7 +231,7 @@ def main(argv=None) -> int:
       print(f"error: {a.checkpoint}: --prior guides the reference lookup; this model does not read one",
             file=sys.stderr)
       return 2
-    fit_priors(a.out / "priors", data_lib.dataset_scene_paths(heldout))
+    prior_seconds = fit_priors(a.out / "priors", data_lib.dataset_scene_paths(heldout))
   from relight import cli as relight_cli
   from relight import baselines
   from relight.heldout import to_unit
@@ -302,10 +312,15 @@ def main(argv=None) -> int:
       guide = read_prior_images(a.out / "priors", s, model.image_size)
       guided.append(lookup_lib.scene_lookup(s["root"], s["inputs"], s["masks"], s["ref"], context=context,
                                             guide_images=guide))
-    add("reference lookup + prior (scene hull)", "-", "-", "-", [x[..., :3] for x in guided], time.perf_counter() - t0)
+    # Its seconds include the priors' fits (the reconstructions), not only the lookups.
+    if prior_seconds is None:
+      print("  (some priors were fitted without a record of their seconds: the row counts the lookups only)")
+    add("reference lookup + prior (scene hull)", "-", "-", "-", [x[..., :3] for x in guided],
+        (prior_seconds or 0.0) + time.perf_counter() - t0)
     preds, seconds = relight_all(model, scenes, n + 1, steps_list[0], guidance_list[0], a.sampler, lookups=guided)
     add("model + prior (scene hull)", n, steps_list[0], guidance_list[0], preds, seconds)
-    if not a.scene_hull:  # the same path without the prior, for the comparison
+    # The same path without the prior, for the comparison (a group of every view already is it).
+    if not a.scene_hull and not all(n + 1 >= len(s["inputs"]) for s in scenes):
       preds, seconds = relight_all(model, scenes, n + 1, steps_list[0], guidance_list[0], a.sampler)
       add("model (scene hull)", n, steps_list[0], guidance_list[0], preds, seconds)
 
@@ -324,8 +339,9 @@ def main(argv=None) -> int:
   print("\n".join(lines))
   best = max((r for r in rows if r["method"].startswith("model")), key=lambda r: r["psnr"])
   # The lookup the best row was conditioned on: its group hulls' at its N, or the scene hull's.
-  lookup_row = next((r for r in rows if r["method"] == "reference lookup, group hulls" and r["N"] == best["N"]),
-                    by_method["reference lookup (no model)"])
+  lookup_row = by_method["reference lookup + prior (scene hull)"] if best["method"] == "model + prior (scene hull)" \
+      else next((r for r in rows if r["method"] == "reference lookup, group hulls" and r["N"] == best["N"]),
+                by_method["reference lookup (no model)"])
   vae = by_method["VAE ceiling (relit_gt round trip)"]
   checks = [
       (f"PSNR >= 20 dB ({best['psnr']:.2f})", best["psnr"] >= 20),
