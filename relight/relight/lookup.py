@@ -191,6 +191,13 @@ def reference_lookup(colors, masks, normals, directions, hit, reference: int, ka
   """
   colors = np.asarray(colors, np.float64)
   masks = np.clip(np.asarray(masks, np.float64), 0.0, 1.0)
+  if guide_images is not None:
+    guide_images = np.asarray(guide_images, np.float64)
+    if guide_images.shape != colors.shape:
+      raise ValueError(f"guide_images {guide_images.shape}: one image per view, {colors.shape}")
+    if not np.isfinite(guide_images).all():
+      raise ValueError("guide_images are not finite")
+    guide_images = np.clip(guide_images, 0.0, 1.0)
   normals, directions = np.asarray(normals, np.float64), np.asarray(directions, np.float64)
   refl = reflected(directions, normals)
   keys = np.flatnonzero(((masks[reference] > 0.5) & hit[reference]).ravel())
@@ -203,23 +210,14 @@ def reference_lookup(colors, masks, normals, directions, hit, reference: int, ka
   keys = keys[np.linspace(0, len(keys) - 1, min(len(keys), MAX_KEYS)).round().astype(int)]
   ref_n, ref_r = normals[reference].reshape(-1, 3)[keys], refl[reference].reshape(-1, 3)[keys]
   ref_c = colors[reference].reshape(-1, 3)[keys]
-  if reference_pixels is not None and chroma_sigma > 0:
+  prior_chroma = None  # with guide_images its guide replaces reference_pixels'
+  if guide_images is not None or (reference_pixels is not None and chroma_sigma > 0):
     from relight.conditioning import masked_blur
     ref_chroma = chromaticity(np.asarray(masked_blur(colors[reference:reference + 1], masks[reference:reference + 1],
                                                      1.0), np.float64)[0])
     key_chroma = ref_chroma.reshape(-1, 3)[keys]
-  prior_chroma = None
-  if guide_images is not None:
-    from relight.conditioning import masked_blur
-    guide_images = np.asarray(guide_images, np.float64)
-    if guide_images.shape != colors.shape:
-      raise ValueError(f"guide_images {guide_images.shape}: one image per view, {colors.shape}")
-    if not np.isfinite(guide_images).all():
-      raise ValueError("guide_images are not finite")
-    prior_chroma = chromaticity(np.asarray(masked_blur(np.clip(guide_images, 0.0, 1.0), masks, 1.0), np.float64))
-    ref_chroma = chromaticity(np.asarray(masked_blur(colors[reference:reference + 1], masks[reference:reference + 1],
-                                                     1.0), np.float64)[0])
-    key_chroma = ref_chroma.reshape(-1, 3)[keys]
+    if guide_images is not None:
+      prior_chroma = chromaticity(np.asarray(masked_blur(guide_images, masks, 1.0), np.float64))
   others = np.arange(len(colors)) != reference
   detail = np.zeros_like(colors)
   if detail_gain > 0 and others.any():

@@ -503,3 +503,7 @@ def test_a_priors_albedo_guide_keeps_albedo_edges_where_the_reference_does_not_s
     assert np.isfinite(lookup.reference_lookup(colors, masks, normals, directions, hit, 0, guide_images=flat)).all()
   with pytest.raises(ValueError, match="one image per view"):
     lookup.reference_lookup(colors, masks, normals, directions, hit, 0, guide_images=prior[:3])
+  broken = prior.copy()
+  broken[1, 5, 5, 0] = np.nan
+  with pytest.raises(ValueError, match="not finite"):
+    lookup.reference_lookup(colors, masks, normals, directions, hit, 0, guide_images=broken)
