@@ -133,32 +133,25 @@ def group_lookups(scenes, group_size: int, context: bool = False) -> list[np.nda
           for s in scenes]
 
 
-PRIOR_STEPS, PRIOR_BATCH = 600, 1024  # launch.demo's reconstruction budget
-
-
 def fit_priors(folder: Path, scene_paths) -> float | None:
-  """Each held-out scene's prior, fitted once into folder/<scene>/ (resumable steps): its raw views
-  reconstructed with appearance embeddings (launch.demo's baseline run), rendered at its training
-  views under the reference's embedding (nerfcast.render_cli --training_views). Run before this
-  process starts JAX: the steps are subprocesses. Returns the seconds the fits took (recorded in
-  folder/<scene>/seconds.json when made, so a rerun reports them too; None where a fit has no
-  record)."""
+  """Each held-out scene's prior (launch.prior), fitted once into folder/<scene>/ as launch.demo
+  fits its baseline (its steps and batch). Run before this process starts JAX: the steps are
+  subprocesses. Returns the seconds the fits took (recorded in folder/<scene>/seconds.json when
+  made, so a rerun reports them too; None where a fit has no record)."""
   from eval.atomic import atomic_write_text
-  from launch.steps import python_module, run_step
+  from launch import demo, prior as prior_lib
+  from launch.steps import python_module
   total = 0.0
   for path in scene_paths:
     job = folder / path.name
     run = job / "run"
     job.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    ran = run_step(job, "prior", python_module(
+    ran, _ = prior_lib.fit_prior(job, python_module(
         "nerfcast.train", "--scene", path, "--out", run, "--no_progress", "--gin_configs",
-        ROOT / "gin_configs/nerfcast/cpu_small.gin", ROOT / "gin_configs/nerfcast/appearance_embedding.gin",
-        "--gin_bindings", f"TrainConfig.max_steps = {PRIOR_STEPS}", f"TrainConfig.batch_size = {PRIOR_BATCH}",
-        "TrainConfig.eval_at_end = False"))
-    ran |= run_step(job, "render_prior", python_module(
-        "nerfcast.render_cli", "--run", run, "--scene", path, "--out", run / "render", "--turntable_frames", 0,
-        "--training_views"), outputs=[run / "render" / "train_preds"])
+        ROOT / "gin_configs/nerfcast/cpu_small.gin", ROOT / f"gin_configs/nerfcast/{prior_lib.VARIANT}.gin",
+        "--gin_bindings", f"TrainConfig.max_steps = {demo.STEPS}", f"TrainConfig.batch_size = {demo.BATCH_SIZE}",
+        "TrainConfig.eval_at_end = False"), run, path)
     record = job / "seconds.json"
     if ran:
       atomic_write_text(record, json.dumps({"seconds": time.perf_counter() - t0}))
@@ -168,13 +161,14 @@ def fit_priors(folder: Path, scene_paths) -> float | None:
 
 def read_prior_images(folder: Path, scene: dict, image_size: int) -> np.ndarray:
   """A held-out scene's prior (fit_priors) at the model's size: [V, S, S, 3] in [0, 1]."""
+  from eval.scene import load_scene
+  from launch import prior as prior_lib
   from relight import cli as relight_cli
   from relight import data as data_lib
-  from eval.scene import load_scene, load_split
-  split = load_split(load_scene(scene["root"]), "train")
-  images = relight_cli.read_prior(folder / scene["name"] / "run" / "render" / "train_preds", split.names,
-                                  split.width, split.height)
-  return np.clip(data_lib.box_downsample(images, image_size), 0.0, 1.0)
+  frames = load_scene(scene["root"], check_files=False).frames_in("train")
+  images = relight_cli.read_prior(folder / scene["name"] / "run" / "render" / prior_lib.TRAINING_VIEWS,
+                                  [f.name for f in frames], frames[0].intrinsics.width, frames[0].intrinsics.height)
+  return data_lib.box_downsample(images, image_size)
 
 
 def relight_all(model, scenes, group_size, steps, guidance, sampler,
@@ -224,20 +218,20 @@ def main(argv=None) -> int:
   if run_cli(claim):
     return 2
   heldout = a.heldout or render_heldout(a.out / "heldout")
+  no_lookup = f"error: {a.checkpoint}: --prior guides the reference lookup; this model does not read one"
   if a.prior:
     from relight import data as data_lib
     record = Path(a.checkpoint) / "relight_export.json"  # an export's record, read before minutes of fitting
     if record.is_file() and not json.loads(record.read_text()).get("reference_lookup_inputs"):
-      print(f"error: {a.checkpoint}: --prior guides the reference lookup; this model does not read one",
-            file=sys.stderr)
+      print(no_lookup, file=sys.stderr)
       return 2
     prior_seconds = fit_priors(a.out / "priors", data_lib.dataset_scene_paths(heldout))
   from relight import cli as relight_cli
   from relight import baselines
   from relight.heldout import to_unit
   model = relight_cli.load_model(a.checkpoint)
-  if a.prior and not model.record.get("reference_lookup_inputs"):
-    print(f"error: {a.checkpoint}: --prior guides the reference lookup; this model does not read one", file=sys.stderr)
+  if a.prior and not model.record.get("reference_lookup_inputs"):  # a training run's record
+    print(no_lookup, file=sys.stderr)
     return 2
   default_steps, default_guidance = relight_cli.inference_defaults(model)
   steps_list = a.steps or [default_steps]

@@ -34,10 +34,14 @@ from pathlib import Path
 from eval import protocol as protocol_lib
 from eval.atomic import claim_output_dir
 from eval.errors import InputError, int_at_least, run_cli
+from launch import prior as prior_lib
 from launch.steps import StepFailed, python_module, run_step
 
 REPO = Path(__file__).resolve().parents[2]
 CHECKPOINT = REPO / "relight" / "checkpoints" / "cpu64"
+# 600 steps of 1024 rays: about 2 minutes per reconstruction on 2 cores, where the cpu_small
+# config's test PSNR has levelled off (bench/bench_nerfcast.py, docs/nerfcast.md).
+STEPS, BATCH_SIZE = 600, 1024
 DEMO_MARKERS = ("demo.json", ".steps")  # written first; .steps: demo folders from before demo.json
 
 
@@ -46,10 +50,8 @@ def main(argv=None) -> int:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--out", type=Path, default=Path("runs/demo"))
   p.add_argument("--size", type=int_at_least(8), default=64, help="image resolution of the built-in scene")
-  # 600 steps of 1024 rays: about 2 minutes per reconstruction on 2 cores, where the cpu_small
-  # config's test PSNR has levelled off (bench/bench_nerfcast.py, docs/nerfcast.md).
-  p.add_argument("--steps", type=int_at_least(1), default=600, help="nerfcast steps per run (CPU demo scale)")
-  p.add_argument("--batch_size", type=int_at_least(1), default=1024, help="nerfcast rays per step")
+  p.add_argument("--steps", type=int_at_least(1), default=STEPS, help="nerfcast steps per run (CPU demo scale)")
+  p.add_argument("--batch_size", type=int_at_least(1), default=BATCH_SIZE, help="nerfcast rays per step")
   p.add_argument("--checkpoint", type=Path, default=CHECKPOINT, help="relighting model checkpoint")
   p.add_argument("--protocol", choices=sorted(protocol_lib.PROTOCOLS), default="object",
                  help="eval protocol (default object: the object over black with the test masks)")
@@ -95,24 +97,25 @@ def _pipeline(args, out: Path) -> int:
     # Test views are scored against the original scene's ground truth.
     render = python_module("nerfcast.render_cli", "--run", run_dir, "--scene", scene_dir, "--out", run_dir / "render")
     run_step(out, f"render_{key}", render + (["--training_views"] if training_views else []),
-             outputs=[run_dir / "render" / "train_preds"] if training_views else [])
+             outputs=[run_dir / "render" / prior_lib.TRAINING_VIEWS] if training_views else [])
     methods[label] = run_dir / "render" / "test_preds"
     plots[f"nerfcast {key}: test PSNR against training seconds and steps"] = run_dir / "psnr_vs_time.png"
     return run_dir
 
   # The baseline first: its renders of the training views under the reference's light are the
   # relighting's prior (the lookup's albedo guide: which material each pixel shows).
-  baseline = reconstruct("raw + appearance emb.", scene_dir, "appearance_embedding", "appearance_embedding",
+  baseline = reconstruct("raw + appearance emb.", scene_dir, prior_lib.VARIANT, prior_lib.VARIANT,
                          training_views=True)
   if (args.checkpoint / "relight_export.json").exists():  # what relight.cli loads
     relit_now = run_step(out, "relight_prior", python_module(
         "relight.cli", "relight", "--checkpoint", args.checkpoint, "--scene", scene_dir, "--out", relit_dir,
-        "--prior", baseline / "render" / "train_preds"), outputs=[relit_dir / "scene.json"])
+        "--prior", baseline / "render" / prior_lib.TRAINING_VIEWS), outputs=[relit_dir / "scene.json"])
+    ours = "full_relit"
     if relit_now:  # new relit views (or a demo folder from before the prior): ours is fitted to them afresh
-      for name in ("nerfcast_full_relit", "render_full_relit"):
-        (out / ".steps" / f"{name}.done").unlink(missing_ok=True)
-      shutil.rmtree(out / "nerfcast" / "full_relit", ignore_errors=True)  # the demo's own run
-    reconstruct("ours (relit + shading emb.)", relit_dir, "full", "full_relit")
+      for step in ("nerfcast", "render"):
+        (out / ".steps" / f"{step}_{ours}.done").unlink(missing_ok=True)
+      shutil.rmtree(out / "nerfcast" / ours, ignore_errors=True)  # the demo's own run
+    reconstruct("ours (relit + shading emb.)", relit_dir, "full", ours)
     methods = {"ours (relit + shading emb.)": methods.pop("ours (relit + shading emb.)"), **methods}
   else:
     print(f"skip relight: no checkpoint at {args.checkpoint}; reconstructing from the raw views only")

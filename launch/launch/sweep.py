@@ -43,6 +43,7 @@ from pathlib import Path
 from eval import platforms
 from eval.atomic import atomic_write_text
 from eval.errors import InputError
+from launch.prior import fit_prior
 from launch.steps import StepFailed, python_module, run_step
 
 REPO = Path(__file__).resolve().parents[2]
@@ -270,11 +271,9 @@ def _relit_scene(job: Job, settings: Settings, folder: Path, env: dict) -> Path:
                       "--out", relit, "--seed", job.seed, "--no-progress")
   if job.relight_prior:
     prior = folder / "prior"
-    run_step(folder, "prior", _train_command(job, settings, job.scene, prior, job.relight_prior, None), env=env)
-    run_step(folder, "render_prior", python_module(
-        "nerfcast.render_cli", "--run", prior, "--scene", job.scene, "--out", prior / "render", "--turntable_frames", 0,
-        "--training_views"), env=env, outputs=[prior / "render" / "train_preds"])
-    cmd += ["--prior", prior / "render" / "train_preds"]
+    _, views = fit_prior(folder, _train_command(job, settings, job.scene, prior, job.relight_prior, None), prior,
+                         job.scene, env)
+    cmd += ["--prior", views]
   if job.relight_steps:
     cmd += ["--steps", job.relight_steps]
   if job.relight_group_size:

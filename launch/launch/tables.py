@@ -32,6 +32,7 @@ from eval import platforms
 from eval import scene as scene_lib
 from eval.atomic import atomic_write_text
 from eval.errors import InputError
+from launch import prior as prior_lib
 from launch import sweep
 
 CHECKPOINT = sweep.REPO / "relight" / "checkpoints" / "cpu64"
@@ -79,7 +80,7 @@ CLAIMS = {
 # What ours' relighting is guided by: the raw views' reconstruction with appearance embeddings
 # (the Table 1 baseline's variant, fitted again in each ours job), rendered at the training views
 # under the reference's light (relight.cli --prior; launch.demo does the same).
-RELIGHT_PRIOR = "appearance_embedding"
+RELIGHT_PRIOR = prior_lib.VARIANT
 
 
 def plan_table(table: int, scenes: list[Path], seeds, checkpoint: Path, relight_steps: int,

@@ -83,15 +83,16 @@ def render_run(run_dir, scene_dir, out_dir=None, *, turntable_frames: int = 24, 
   if training_views:
     info["training_frames"] = list(data.train.names)
   with atomic_dir(out, RENDER_INFO, info, overwrite=overwrite) as tmp:
-    _write_outputs(tmp, data, outputs, frames, color_space, fps, progress)
-    for name, rgb in zip(data.train.names, [] if train_rgb is None else train_rgb):
-      imageio.write_png(tmp / "train_preds" / f"{name}.png", to_display(rgb, color_space))
+    _write_outputs(tmp, data, outputs, train_rgb, frames, color_space, fps, progress)
   log.info("rendered %d test views%s of step %d to %s", len(test_names),
            f" and {len(data.train.names)} training views" if training_views else "", trainer.step, out)
   return out
 
 
-def _write_outputs(out: Path, data, outputs: dict, frames, color_space: str, fps: int, progress: bool) -> None:
+def _write_outputs(out: Path, data, outputs: dict, train_rgb, frames, color_space: str, fps: int,
+                   progress: bool) -> None:
+  for name, rgb in zip(data.train.names, [] if train_rgb is None else train_rgb):
+    imageio.write_png(out / "train_preds" / f"{name}.png", to_display(rgb, color_space))
   for i, name in enumerate(tqdm([] if data.test is None else data.test.names, desc="write", disable=not progress)):
     imageio.write_png(out / "test_preds" / f"{name}.png", to_display(outputs["rgb"][i], color_space))
     if "depth" in outputs:

@@ -327,7 +327,7 @@ def relight_scene(checkpoint, scene_dir, out_dir, *, reference=None, group_size=
   if prior is not None:
     if not model.record.get("reference_lookup_inputs"):
       raise InputError(checkpoint, "--prior guides the reference lookup; this model does not read one")
-    guide_images = np.clip(data_lib.box_downsample(prior_images, size), 0.0, 1.0)
+    guide_images = data_lib.box_downsample(prior_images, size)  # means of [0, 1] pixels
   lookup = None
   if model.record.get("reference_lookup_inputs"):
     from relight import lookup as lookup_lib

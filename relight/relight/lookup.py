@@ -230,11 +230,12 @@ def reference_lookup(colors, masks, normals, directions, hit, reference: int, ka
     where = (masks[v] > 0) & hit[v]  # only the pixels the result keeps are looked up
     if not where.any():
       continue
-    by_n, _ = _kernel_mean(normals[v][where], ref_n, ref_c, kappa)
-    by_r, w_r = _kernel_mean(refl[v][where], ref_r, ref_c, kappa)
+    n_q, r_q = normals[v][where], refl[v][where]
+    by_n, _ = _kernel_mean(n_q, ref_n, ref_c, kappa)
+    by_r, w_r = _kernel_mean(r_q, ref_r, ref_c, kappa)
     if prior_chroma is not None:
       guide = (prior_chroma[v][where], key_chroma, PRIOR_CHROMA_SIGMA)
-      for by, queries, ref_q in ((by_n, normals[v][where], ref_n), (by_r, refl[v][where], ref_r)):
+      for by, queries, ref_q in ((by_n, n_q, ref_n), (by_r, r_q, ref_r)):
         guided, w_g = _kernel_mean(queries, ref_q, ref_c, kappa, guide)
         by[:] = (w_g * guided + GUIDE_PRIOR * by) / (w_g + GUIDE_PRIOR)
     elif reference_pixels is not None and chroma_sigma > 0:
@@ -244,7 +245,7 @@ def reference_lookup(colors, masks, normals, directions, hit, reference: int, ka
       on_object = masks[reference][row, col] > 0.99  # the point lies on the reference's object, not its edge
       seen, col, row = seen[on_object], col[on_object], row[on_object]
       if len(seen):
-        guided, w_g = _kernel_mean(normals[v][where][seen], ref_n, ref_c, kappa,
+        guided, w_g = _kernel_mean(n_q[seen], ref_n, ref_c, kappa,
                                    (ref_chroma[row, col], key_chroma, chroma_sigma))
         by_n[seen] = (w_g * guided + GUIDE_PRIOR * by_n[seen]) / (w_g + GUIDE_PRIOR)
     # Trust follows the reflected lookup's weight (min(w_n, w_r) trusted the normal lookup less and
